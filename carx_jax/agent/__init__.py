@@ -1,0 +1,123 @@
+"""ARX-EFE agents: a group of scalar agents, one per plant output.
+
+Contract: ``init(spec, params) -> beliefs``, ``update(beliefs, x, y)`` and
+``act(spec, params, beliefs, x0) -> (u, info)``, each over all agents at once
+(vmapped over the leading agent axis). Static structure lives in
+:class:`AgentSpec`; the numbers a sweep varies live in :class:`AgentParams`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from carx_jax.agent import belief, efe, memory
+from carx_jax.agent.belief import NormalGamma
+from carx_jax.agent.efe import ActInfo, EFEParams
+from carx_jax.agent.memory import MemorySpec
+from carx_jax.types import Array
+
+
+class AgentSpec(NamedTuple):
+    """Static (shape- and branch-deciding) settings of the agent group."""
+
+    memory: MemorySpec
+    n_grid: int
+    efe_form: str
+    terms: tuple[str, ...]
+
+
+class AgentParams(NamedTuple):
+    """Traced settings, one entry per agent where it varies by agent."""
+
+    alpha0: Array  # ()
+    beta0: Array  # ()
+    lambda0: Array  # ()
+    eta: Array  # ()
+    goal_mean: Array  # (agents,)
+    goal_var: Array  # (agents,)
+
+
+def make_spec(cfg) -> AgentSpec:
+    """Static spec from an :class:`carx_jax.config.ExperimentConfig`."""
+    a = cfg.agent
+    mem = MemorySpec(
+        n_agents=cfg.n_agents,
+        memory_y=a.memory_y,
+        memory_u=a.memory_u,
+        memory_other_y=a.memory_other_y,
+        coupled=a.coupled,
+    )
+    return AgentSpec(memory=mem, n_grid=a.n_grid, efe_form=a.efe_form, terms=a.efe_terms.names())
+
+
+def make_params(cfg, dtype) -> AgentParams:
+    a = cfg.agent
+    arr = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
+    return AgentParams(
+        alpha0=arr(a.alpha0),
+        beta0=arr(a.beta0),
+        lambda0=arr(a.lambda0),
+        eta=arr(a.eta),
+        goal_mean=arr(a.goal_mean),
+        goal_var=arr(a.goal_var),
+    )
+
+
+def init(spec: AgentSpec, params: AgentParams) -> NormalGamma:
+    """Prior beliefs, mu0 = 0 and Lambda0 = lambda0 I, stacked over agents."""
+    n, d = spec.memory.n_agents, spec.memory.dim
+    dtype = params.alpha0.dtype
+    one = belief.NormalGamma(
+        mean=jnp.zeros((d,), dtype),
+        chol=jnp.sqrt(params.lambda0) * jnp.eye(d, dtype=dtype),
+        alpha=params.alpha0,
+        beta=params.beta0,
+    )
+    return jax.tree.map(lambda leaf: jnp.broadcast_to(leaf, (n,) + leaf.shape), one)
+
+
+def update(beliefs: NormalGamma, x: Array, y: Array) -> NormalGamma:
+    """Every agent's Normal-Gamma update with its regressor x[i] and reading y[i]."""
+    return jax.vmap(belief.update)(beliefs, x, y)
+
+
+def score(beliefs: NormalGamma, x: Array, y: Array) -> Array:
+    """Surprise -log p(y_i | x_i) under each agent's current predictive, (agents,)."""
+    return -jax.vmap(lambda b, xi, yi: belief.student_t_logpdf(yi, belief.predictive(b, xi)))(beliefs, x, y)
+
+
+def act(
+    spec: AgentSpec, params: AgentParams, grid: Array, beliefs: NormalGamma, x0: Array
+) -> tuple[Array, ActInfo]:
+    """Each agent's MAP control over the grid; x0 has 0 in the current-control slot."""
+    efe_params = EFEParams(
+        goal_mean=params.goal_mean,
+        goal_var=params.goal_var,
+        eta=jnp.broadcast_to(params.eta, params.goal_mean.shape),
+    )
+    choose = lambda b, x, p: efe.act(  # noqa: E731
+        b, x, spec.memory.control_index, grid, p, form=spec.efe_form, terms=spec.terms
+    )
+    return jax.vmap(choose)(beliefs, x0, efe_params)
+
+
+__all__ = [
+    "ActInfo",
+    "AgentParams",
+    "AgentSpec",
+    "EFEParams",
+    "MemorySpec",
+    "NormalGamma",
+    "act",
+    "belief",
+    "efe",
+    "init",
+    "make_params",
+    "make_spec",
+    "memory",
+    "score",
+    "update",
+]

@@ -1,0 +1,184 @@
+"""One episode as a pure function of its noise, run under ``lax.scan``, batched by ``vmap``.
+
+Step k = 1..T of an episode, for every agent i at once (the issue's order):
+
+  1. y_k is the reading (y_1 from the initial state);
+  2. x = regressor of the memories *before* y_k enters them;
+  3. score y_k: surprise under the belief before the update, goal NLL;
+  4. Normal-Gamma update with (x, y_k);
+  5. y_k enters the output memory; choose u_k by grid search over x(u) and
+     record the one-step prediction of y_{k+1};
+
+then the plant runs with the clamped controls and y_{k+1} is read with
+``noise[k]`` (row 0 is the first reading's noise).
+
+Episode e's noise is drawn from ``fold_in(key(seed), e)``: a result never
+depends on how many episodes run together, and two conditions run with the same
+seed see the same noise (common random numbers).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from carx_jax import agent
+from carx_jax.agent import belief, efe, memory
+from carx_jax.plants import get_plant
+from carx_jax.types import Array, Trajectory
+
+
+class PlantStatic(NamedTuple):
+    """The plant settings that decide code, not numbers."""
+
+    name: str
+    integrator: str
+    substeps: int
+
+
+class EpisodeSpec(NamedTuple):
+    """Everything static about an episode: one compiled function per distinct spec."""
+
+    plant: PlantStatic
+    agent: agent.AgentSpec
+    steps: int
+    dtype: str
+
+
+class EpisodeParams(NamedTuple):
+    """Everything traced: plant constants and agent numbers (a sweep may vmap these)."""
+
+    plant: Any
+    agent: agent.AgentParams
+
+
+class Carry(NamedTuple):
+    state: Array  # plant state
+    y: Array  # (agents,) reading y_k, not yet scored
+    beliefs: belief.NormalGamma  # stacked over agents
+    mem: memory.Memory
+
+
+def make_spec(cfg) -> EpisodeSpec:
+    p = cfg.plant
+    return EpisodeSpec(
+        plant=PlantStatic(name=p.name, integrator=p.integrator, substeps=p.substeps),
+        agent=agent.make_spec(cfg),
+        steps=cfg.steps,
+        dtype=cfg.dtype,
+    )
+
+
+def make_params(cfg) -> EpisodeParams:
+    dtype = jnp.dtype(cfg.dtype)
+    plant = get_plant(cfg.plant)
+    return EpisodeParams(plant=plant.make_params(cfg.plant, dtype), agent=agent.make_params(cfg, dtype))
+
+
+def make_episode(spec: EpisodeSpec) -> Callable[[EpisodeParams, Array], Trajectory]:
+    """Pure function ``episode(params, noise) -> Trajectory`` of one episode.
+
+    ``noise`` is (steps + 1, agents) standard-normal; the result's fields are (steps, agents).
+    """
+    plant = get_plant(spec.plant)
+    mspec = spec.agent.memory
+
+    def episode(params: EpisodeParams, noise: Array) -> Trajectory:
+        pp, ap = params.plant, params.agent
+        dtype = noise.dtype
+        step_params = plant.discretize(pp)  # hoisted out of the time loop
+        grid = efe.control_grid(pp.u_min, pp.u_max, spec.agent.n_grid, dtype)
+        zeros = jnp.zeros((mspec.n_agents,), dtype)
+        state0 = plant.init(pp)
+        carry0 = Carry(
+            state=state0,
+            y=plant.observe(pp, state0, noise[0]),
+            beliefs=agent.init(spec.agent, ap),
+            mem=memory.init(mspec, dtype),
+        )
+
+        def body(carry: Carry, noise_next: Array) -> tuple[Carry, Trajectory]:
+            y = carry.y
+            x = memory.regressors(mspec, carry.mem)
+            surprise = agent.score(carry.beliefs, x, y)
+            goal_nll = belief.gaussian_nll(y, ap.goal_mean, ap.goal_var)
+            beliefs = agent.update(carry.beliefs, x, y)
+            yhist = memory.push(carry.mem.yhist, y)
+            x0 = memory.regressors(mspec, memory.Memory(yhist, memory.push(carry.mem.uhist, zeros)))
+            u, info = agent.act(spec.agent, ap, grid, beliefs, x0)
+            state = plant.step(step_params, carry.state, u)
+            out = Trajectory(
+                y=y,
+                u=u,
+                z=plant.observe(pp, state, zeros),
+                pred_mean=info.pred_mean,
+                pred_var=info.pred_var,
+                surprise=surprise,
+                goal_nll=goal_nll,
+            )
+            nxt = Carry(
+                state=state,
+                y=plant.observe(pp, state, noise_next),
+                beliefs=beliefs,
+                mem=memory.Memory(yhist, memory.push(carry.mem.uhist, u)),
+            )
+            return nxt, out
+
+        _, traj = jax.lax.scan(body, carry0, noise[1:])
+        return traj
+
+    return episode
+
+
+@functools.lru_cache(maxsize=64)
+def batched_episodes(spec: EpisodeSpec) -> Callable[[EpisodeParams, Array], Trajectory]:
+    """The jitted, vmapped episode function for a spec (compiled once per shape)."""
+    return jax.jit(jax.vmap(make_episode(spec), in_axes=(None, 0)))
+
+
+@functools.partial(jax.jit, static_argnames=("steps", "n_agents"))
+def _noise(seed: Array, episode_ids: Array, steps: int, n_agents: int) -> Array:
+    root = jax.random.key(seed)
+    draw = lambda e: jax.random.normal(jax.random.fold_in(root, e), (steps + 1, n_agents), jnp.float64)  # noqa: E731
+    return jax.vmap(draw)(episode_ids)
+
+
+def episode_noise(seed: int, episode_ids, steps: int, n_agents: int, dtype="float64") -> Array:
+    """Standard-normal observation noise (len(ids), steps + 1, agents) of the given episodes.
+
+    Drawn in float64 from ``fold_in(key(seed), e)`` and then cast, so float32 runs see
+    the same noise as float64 runs, rounded.
+    """
+    ids = jnp.asarray(np.asarray(episode_ids, dtype=np.uint32))
+    return _noise(jnp.uint32(seed), ids, steps, n_agents).astype(dtype)
+
+
+def rollout(cfg, noise) -> Trajectory:
+    """Run ``noise.shape[0]`` episodes of ``cfg`` on the given noise.
+
+    Args:
+      cfg: an :class:`carx_jax.config.ExperimentConfig` (``cfg.episodes`` is ignored here).
+      noise: standard-normal draws, (episodes, steps + 1, agents); row 0 is the first reading's.
+
+    Returns:
+      Trajectory with fields shaped (episodes, steps, agents).
+    """
+    expected = (cfg.steps + 1, cfg.n_agents)
+    shape = tuple(np.shape(noise))
+    if len(shape) != 3 or shape[1:] != expected:
+        raise ValueError(
+            f"noise has shape {shape}: must be (episodes, steps + 1, agents) = (E, {expected[0]}, {expected[1]})"
+        )
+    spec = make_spec(cfg)
+    noise = jnp.asarray(noise, dtype=cfg.dtype)
+    return batched_episodes(spec)(make_params(cfg), noise)
+
+
+def simulate(cfg) -> Trajectory:
+    """All ``cfg.episodes`` episodes with noise drawn from ``cfg.seed`` (see :func:`episode_noise`)."""
+    noise = episode_noise(cfg.seed, np.arange(cfg.episodes), cfg.steps, cfg.n_agents, cfg.dtype)
+    return rollout(cfg, noise)

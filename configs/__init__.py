@@ -1,0 +1,1 @@
+"""Hydra configs shipped with carx-jax (this folder is the package ``carx_jax.configs``)."""
