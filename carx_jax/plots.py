@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import os
 import pathlib
-import tempfile
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
+
+from carx_jax.io import atomic_path
 
 __all__ = ["paper_figures", "save_figure"]
 
@@ -48,17 +49,9 @@ def save_figure(fig: Figure, path: str | os.PathLike) -> pathlib.Path:
     fmt = path.suffix.lstrip(".").lower()
     if fmt not in _FORMATS:
         raise ValueError(f"unsupported figure format {fmt!r} for {path}; use one of {_FORMATS}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # Same folder as the target so os.replace is a same-filesystem atomic rename.
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        # Format given explicitly: the temporary suffix carries no format information.
+    # The temporary name carries no format, so give it explicitly.
+    with atomic_path(path) as tmp:
         fig.savefig(tmp, format=fmt)
-        os.replace(tmp, path)
-    except BaseException:
-        pathlib.Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 

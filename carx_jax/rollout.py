@@ -134,6 +134,12 @@ def make_episode(spec: EpisodeSpec) -> Callable[[EpisodeParams, Array], Trajecto
     return episode
 
 
+# XLA on the CPU compiles very small batches (seen: fewer than 8) into different
+# code, whose round-off differs in the last bit. Padding every batch to a multiple
+# of 8 makes an episode's result independent of how many run beside it, to the bit.
+BATCH_MULTIPLE = 8
+
+
 @functools.lru_cache(maxsize=64)
 def batched_episodes(spec: EpisodeSpec) -> Callable[[EpisodeParams, Array], Trajectory]:
     """The jitted, vmapped episode function for a spec (compiled once per shape)."""
@@ -175,7 +181,12 @@ def rollout(cfg, noise) -> Trajectory:
         )
     spec = make_spec(cfg)
     noise = jnp.asarray(noise, dtype=cfg.dtype)
-    return batched_episodes(spec)(make_params(cfg), noise)
+    n = shape[0]
+    padded = -(-max(n, 1) // BATCH_MULTIPLE) * BATCH_MULTIPLE
+    if padded != n:  # repeat the last episode's noise; the extra rows are dropped
+        noise = jnp.concatenate([noise, jnp.broadcast_to(noise[-1:], (padded - n,) + expected)])
+    traj = batched_episodes(spec)(make_params(cfg), noise)
+    return traj if padded == n else Trajectory(*(f[:n] for f in traj))
 
 
 def simulate(cfg) -> Trajectory:

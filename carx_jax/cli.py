@@ -1,0 +1,46 @@
+"""The ``carx-jax`` command: a Hydra app over :func:`carx_jax.experiment.run`.
+
+Hydra composes ``configs/config.yaml`` with the command-line overrides; we turn
+the result into frozen dataclasses (validated, before anything compiles) and
+write every file under Hydra's output folder. A bad value is one line on stderr
+naming the field, the value and what is allowed, with exit status 2.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+import carx_jax  # noqa: F401  (enables float64 before any array exists)
+from carx_jax.config import ConfigError, config_dir, from_omegaconf
+
+log = logging.getLogger("carx_jax")
+
+
+def _task(dcfg: DictConfig) -> None:
+    try:
+        cfg = from_omegaconf(OmegaConf.to_container(dcfg, resolve=True))
+    except ConfigError as err:
+        print(f"carx-jax: error: {err}", file=sys.stderr)
+        sys.exit(2)
+    from carx_jax import experiment
+
+    outdir = HydraConfig.get().runtime.output_dir
+    log.info("carx-jax %s: %d episodes x %s, output %s", carx_jax.__version__, cfg.episodes, cfg.conditions, outdir)
+    experiment.run(cfg, outdir)
+
+
+_app = hydra.main(config_path=config_dir(), config_name="config", version_base=None)(_task)
+
+
+def main() -> None:
+    """Console-script entry point."""
+    _app()
+
+
+if __name__ == "__main__":
+    main()
