@@ -29,6 +29,8 @@ def _task(dcfg: DictConfig) -> None:
         sys.exit(2)
     from carx_jax import experiment
 
+    # JAX logs its backend probing (TPU, CUDA...) at INFO; Hydra shows INFO by default.
+    logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
     outdir = HydraConfig.get().runtime.output_dir
     log.info("carx-jax %s: %d episodes x %s, output %s", carx_jax.__version__, cfg.episodes, cfg.conditions, outdir)
     experiment.run(cfg, outdir)

@@ -23,7 +23,7 @@ import numpy as np
 
 from carx_jax import io, plots, stats
 from carx_jax.config import ExperimentConfig, to_dict
-from carx_jax.rollout import episode_noise, rollout
+from carx_jax.episode import episode_noise, rollout
 from carx_jax.types import Trajectory
 
 log = logging.getLogger(__name__)

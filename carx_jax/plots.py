@@ -82,7 +82,7 @@ def _grid(data: Mapping[str, Mapping[str, np.ndarray]], n_agents: int, *, suptit
     """Lays out one panel per (condition row, agent column) and lets ``panel`` draw it."""
     n_rows = len(data)
     fig = Figure(figsize=(4.5 * n_agents + 0.5, 2.6 * n_rows + 0.6), dpi=dpi, layout="constrained")
-    axes = fig.subplots(n_rows, n_agents, sharex=True, squeeze=False)
+    axes = fig.subplots(n_rows, n_agents, sharex=True, sharey="col", squeeze=False)
     for r, (name, arrays) in enumerate(data.items()):
         for a in range(n_agents):
             ax = axes[r, a]

@@ -4,6 +4,7 @@ defaults:
   - plant: msd
   - agent: arx_efe
   - _self_
+  - experiment: null     # presets in configs/experiment/, e.g. experiment=published_code
 
 seed: 0            # master seed; episode e uses fold_in(key(seed), e)
 episodes: 1000     # seeded episodes per condition
@@ -15,3 +16,8 @@ output:
   figure_episode: 0      # which episode the figures show
   figure_format: png     # png | pdf | svg
   trajectories: true     # write trajectories.npz
+
+hydra:
+  job:
+    name: carx-jax
+    chdir: false         # outputs go to hydra.runtime.output_dir; the cwd is left alone

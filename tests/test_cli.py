@@ -1,0 +1,71 @@
+"""The carx-jax command: files it writes, and bad input handled without a traceback or compile."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+FIELDS = ("y", "u", "z", "pred_mean", "pred_var", "surprise", "goal_nll")
+
+
+def run_cli(tmp_path, *overrides, log_compiles=False):
+    env = {**os.environ, "JAX_LOG_COMPILES": "1" if log_compiles else "0", "HYDRA_FULL_ERROR": "0"}
+    return subprocess.run(
+        [sys.executable, "-m", "carx_jax.cli", f"hydra.run.dir={tmp_path / 'run'}", *overrides],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600,
+    )
+
+
+@pytest.mark.slow
+def test_cli_writes_summary_trajectories_and_figures(tmp_path):
+    out = run_cli(tmp_path, "episodes=8", "steps=12", log_compiles=True)
+    assert out.returncode == 0, out.stderr
+    assert "Compiling" in out.stdout + out.stderr  # positive control for the no-compile test below
+    run = tmp_path / "run"
+    summary = json.loads((run / "summary.json").read_text())
+    assert set(summary["conditions"]) == {"coupled", "uncoupled"}
+    for cond in summary["conditions"].values():
+        assert cond["episodes"] == 8 and cond["diverged"] == 0
+        assert [a["agent"] for a in cond["agents"]] == [0, 1]
+        s = cond["agents"][0]["mean_surprise"]
+        assert s["ci95"][0] <= s["mean"] <= s["ci95"][1] and s["n"] == 8
+    assert summary["config"]["episodes"] == 8
+    assert len(summary["paired_uncoupled_minus_coupled"]["agents"]) == 2
+    data = np.load(run / "trajectories.npz")
+    for cond in ("coupled", "uncoupled"):
+        for f in FIELDS:
+            assert data[f"{cond}_{f}"].shape == (8, 12, 2)
+    np.testing.assert_allclose(data["time"], 1.2 * np.arange(1, 13))
+    for name in ("observations", "controls", "goal_alignment", "surprise"):
+        assert (run / f"{name}.png").stat().st_size > 10_000
+    info = json.loads((run / "run_info.json").read_text())
+    assert info["environment"]["x64"] is True
+    assert not list(run.glob(".*.tmp"))  # no temporary files left behind
+
+
+@pytest.mark.parametrize(
+    "override,field",
+    [
+        ("plant.obs_noise_var=-1", "plant.obs_noise_var"),
+        ("agent.n_grid=1", "agent.n_grid"),
+        ("plant.integrator=rk4", "plant.integrator"),
+        ("steps=0", "steps"),
+    ],
+)
+def test_cli_bad_value_one_clear_line_no_traceback_no_compile(tmp_path, override, field):
+    out = run_cli(tmp_path, override, log_compiles=True)
+    assert out.returncode == 2
+    lines = [line for line in out.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"carx-jax: error: {field} = "), out.stderr
+    assert "Traceback" not in out.stderr + out.stdout
+    assert "Compiling" not in out.stderr + out.stdout
+    assert not (tmp_path / "run" / "summary.json").exists()
+
+
+def test_cli_unknown_key_fails(tmp_path):
+    out = run_cli(tmp_path, "agent.colour=red")
+    assert out.returncode != 0
+    assert "agent.colour" in out.stderr and "Traceback" not in out.stderr

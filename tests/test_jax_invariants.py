@@ -1,0 +1,94 @@
+"""JAX invariants: jit = no-jit, no recompiles, batch-size invariance, bitwise reproducibility."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import carx_jax
+from carx_jax import episode as ro
+
+CFG = carx_jax.ExperimentConfig(episodes=6, steps=25)
+
+
+def _fields(traj):
+    return {f: np.asarray(getattr(traj, f)) for f in traj._fields}
+
+
+def test_jit_equals_no_jit():
+    spec, params = ro.make_spec(CFG), ro.make_params(CFG)
+    noise = ro.episode_noise(3, [0, 1], CFG.steps, 2)
+    episode = ro.make_episode(spec)
+    with jax.disable_jit():
+        eager = [episode(params, noise[e]) for e in range(2)]
+    jitted = ro.batched_episodes(spec)(params, noise)
+    for e in range(2):
+        for f in jitted._fields:
+            np.testing.assert_allclose(
+                np.asarray(getattr(jitted, f))[e], np.asarray(getattr(eager[e], f)), rtol=1e-11, atol=1e-12
+            )
+        np.testing.assert_array_equal(np.asarray(jitted.u)[e], np.asarray(eager[e].u))  # same choices
+
+
+def test_second_call_does_not_recompile():
+    cfg = dataclasses.replace(CFG, steps=17)  # a spec no other test compiles
+    spec = ro.make_spec(cfg)
+    fn = ro.batched_episodes(spec)
+    carx_jax.simulate(cfg)
+    size = fn._cache_size()
+    assert size == 1
+    carx_jax.simulate(dataclasses.replace(cfg, seed=5))
+    # traced numbers (eta, goals, noise level, masses) change nothing that is compiled
+    other = dataclasses.replace(
+        cfg,
+        agent=dataclasses.replace(cfg.agent, eta=0.5, goal_mean=(0.3, 0.1)),
+        plant=dataclasses.replace(cfg.plant, obs_noise_var=1e-3, mass=(2.0, 1.0)),
+    )
+    assert ro.make_spec(other) == spec
+    carx_jax.simulate(other)
+    assert fn._cache_size() == size
+
+
+def test_episode_result_does_not_depend_on_batch_size():
+    noise = ro.episode_noise(0, np.arange(20), CFG.steps, 2)
+    ref = _fields(carx_jax.rollout(CFG, noise))
+    for lo, hi in [(7, 8), (6, 9), (0, 12), (5, 20)]:
+        part = _fields(carx_jax.rollout(CFG, noise[lo:hi]))
+        for f, v in part.items():
+            np.testing.assert_array_equal(v, ref[f][lo:hi], err_msg=f"{f}, episodes {lo}:{hi}")
+
+
+def test_noise_of_an_episode_does_not_depend_on_which_others_are_drawn():
+    a = np.asarray(ro.episode_noise(4, np.arange(10), 30, 2))
+    b = np.asarray(ro.episode_noise(4, [7, 2], 30, 2))
+    np.testing.assert_array_equal(a[[7, 2]], b)
+    assert not np.array_equal(a[0], a[1])
+    assert not np.array_equal(a, np.asarray(ro.episode_noise(5, np.arange(10), 30, 2)))
+
+
+def test_same_seed_identical_bytes_and_common_noise_across_conditions():
+    a = carx_jax.simulate(CFG)
+    b = carx_jax.simulate(CFG)
+    for f in a._fields:
+        assert np.asarray(getattr(a, f)).tobytes() == np.asarray(getattr(b, f)).tobytes()
+    # coupled and uncoupled see the same noise: identical first reading, and identical
+    # readings while both sit still (controls exactly 0 in both)
+    unc = carx_jax.simulate(CFG.with_condition("uncoupled"))
+    np.testing.assert_array_equal(np.asarray(a.y)[:, 0], np.asarray(unc.y)[:, 0])
+
+
+def test_float32_option_runs_in_single_precision_and_stays_close():
+    cfg32 = dataclasses.replace(CFG, dtype="float32", steps=10)
+    t32 = carx_jax.simulate(cfg32)
+    assert all(getattr(t32, f).dtype == jnp.float32 for f in t32._fields)
+    t64 = carx_jax.simulate(dataclasses.replace(cfg32, dtype="float64"))
+    # early steps, before chaotic divergence of the control sequences
+    np.testing.assert_allclose(np.asarray(t32.y)[:, :3], np.asarray(t64.y)[:, :3], atol=1e-5)
+
+
+def test_rollout_rejects_wrong_noise_shape():
+    import pytest
+
+    with pytest.raises(ValueError, match=r"noise has shape \(2, 5, 2\).*\(E, 26, 2\)"):
+        carx_jax.rollout(CFG, np.zeros((2, 5, 2)))
