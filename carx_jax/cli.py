@@ -31,9 +31,22 @@ def _task(dcfg: DictConfig) -> None:
 
     # JAX logs its backend probing (TPU, CUDA...) at INFO; Hydra shows INFO by default.
     logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
+    from carx_jax.montecarlo import RunFolderError
+
     outdir = HydraConfig.get().runtime.output_dir
     log.info("carx-jax %s: %d episodes x %s, output %s", carx_jax.__version__, cfg.episodes, cfg.conditions, outdir)
-    experiment.run(cfg, outdir)
+    try:
+        experiment.run(cfg, outdir)
+    except RunFolderError as err:
+        print(f"carx-jax: error: {err}", file=sys.stderr)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        print(
+            f"carx-jax: interrupted; the completed chunks are saved in {outdir}. "
+            f"Run the same command with hydra.run.dir={outdir} to continue.",
+            file=sys.stderr,
+        )
+        sys.exit(130)
 
 
 _app = hydra.main(config_path=config_dir(), config_name="config", version_base=None)(_task)

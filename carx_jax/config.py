@@ -22,6 +22,7 @@ from typing import Any
 
 INTEGRATORS = ("verlet", "exact", "legacy")
 EFE_FORMS = ("paper", "legacy")
+GRID_SEARCHES = ("full", "stationary")
 PLANTS = ("msd_chain",)
 DTYPES = ("float64", "float32")
 CONDITIONS = ("coupled", "uncoupled")
@@ -161,6 +162,7 @@ class AgentConfig:
     goal_mean: tuple[float, ...] = (1.0, 2.0)
     goal_var: tuple[float, ...] = (1.0, 1.0)
     n_grid: int = 999
+    grid_search: str = "full"
     efe_terms: EFETerms = field(default_factory=EFETerms)
 
     def __post_init__(self):
@@ -179,6 +181,38 @@ class AgentConfig:
         _each("agent.goal_mean", self.goal_mean, _finite)
         _each("agent.goal_var", self.goal_var, _positive)
         _int_at_least("agent.n_grid", self.n_grid, 2)
+        _choice("agent.grid_search", self.grid_search, GRID_SEARCHES)
+
+
+PROGRESS = ("auto", "bar", "log", "off")
+
+
+@dataclass(frozen=True)
+class MCConfig:
+    """How the episodes are run: chunks, memory, progress, sweeps, devices."""
+
+    chunk_size: int = 2000
+    keep_trajectories: int = 16
+    progress: str = "auto"
+    log_every_s: float = 10.0
+    vectorize_sweep: bool = False
+    shard: bool = True
+
+    def __post_init__(self):
+        _int_at_least("mc.chunk_size", self.chunk_size, 1)
+        _int_at_least("mc.keep_trajectories", self.keep_trajectories, 0)
+        _choice("mc.progress", self.progress, PROGRESS)
+        _positive("mc.log_every_s", self.log_every_s)
+
+
+@dataclass(frozen=True)
+class StatsConfig:
+    """Statistics settings."""
+
+    settle_tol: float = 0.1
+
+    def __post_init__(self):
+        _positive("stats.settle_tol", self.settle_tol)
 
 
 @dataclass(frozen=True)
@@ -189,6 +223,7 @@ class OutputConfig:
     figure_episode: int = 0
     figure_format: str = "png"
     trajectories: bool = True
+    episode_stats: bool = True
 
     def __post_init__(self):
         _int_at_least("output.figure_episode", self.figure_episode, 0)
@@ -200,12 +235,14 @@ class ExperimentConfig:
     """One experiment: plant, agents, horizon and Monte Carlo size."""
 
     seed: int = 0
-    episodes: int = 1000
+    episodes: int = 10000
     steps: int = 90
     dtype: str = "float64"
     conditions: tuple[str, ...] = CONDITIONS
     plant: PlantConfig = field(default_factory=PlantConfig)
     agent: AgentConfig = field(default_factory=AgentConfig)
+    mc: MCConfig = field(default_factory=MCConfig)
+    stats: StatsConfig = field(default_factory=StatsConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 
     def __post_init__(self):
@@ -226,9 +263,12 @@ class ExperimentConfig:
                 raise ConfigError(
                     f"agent.{key}", list(values), f"must have one entry per agent ({n}, one per plant.mass)"
                 )
-        if self.output.figure_episode >= self.episodes:
+        if self.output.figures and self.output.figure_episode >= min(self.episodes, self.mc.keep_trajectories):
             raise ConfigError(
-                "output.figure_episode", self.output.figure_episode, f"must be < episodes ({self.episodes})"
+                "output.figure_episode",
+                self.output.figure_episode,
+                f"must be < episodes ({self.episodes}) and < mc.keep_trajectories ({self.mc.keep_trajectories}),"
+                " or set output.figures=false",
             )
 
     @property
@@ -363,7 +403,9 @@ __all__ = [
     "ConfigError",
     "EFETerms",
     "ExperimentConfig",
+    "MCConfig",
     "OutputConfig",
+    "StatsConfig",
     "PlantConfig",
     "config_dir",
     "from_dict",

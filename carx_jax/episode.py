@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from carx_jax import agent
-from carx_jax.agent import belief, efe, memory
+from carx_jax.agent import belief, memory
 from carx_jax.plants import get_plant
 from carx_jax.types import Array, Trajectory
 
@@ -91,7 +91,6 @@ def make_episode(spec: EpisodeSpec) -> Callable[[EpisodeParams, Array], Trajecto
         pp, ap = params.plant, params.agent
         dtype = noise.dtype
         step_params = plant.discretize(pp)  # hoisted out of the time loop
-        grid = efe.control_grid(pp.u_min, pp.u_max, spec.agent.n_grid, dtype)
         zeros = jnp.zeros((mspec.n_agents,), dtype)
         state0 = plant.init(pp)
         carry0 = Carry(
@@ -104,12 +103,11 @@ def make_episode(spec: EpisodeSpec) -> Callable[[EpisodeParams, Array], Trajecto
         def body(carry: Carry, noise_next: Array) -> tuple[Carry, Trajectory]:
             y = carry.y
             x = memory.regressors(mspec, carry.mem)
-            surprise = agent.score(carry.beliefs, x, y)
+            beliefs, surprise = agent.update(carry.beliefs, x, y)
             goal_nll = belief.gaussian_nll(y, ap.goal_mean, ap.goal_var)
-            beliefs = agent.update(carry.beliefs, x, y)
             yhist = memory.push(carry.mem.yhist, y)
             x0 = memory.regressors(mspec, memory.Memory(yhist, memory.push(carry.mem.uhist, zeros)))
-            u, info = agent.act(spec.agent, ap, grid, beliefs, x0)
+            u, info = agent.act(spec.agent, ap, (pp.u_min, pp.u_max), beliefs, x0)
             state = plant.step(step_params, carry.state, u)
             out = Trajectory(
                 y=y,

@@ -1,12 +1,19 @@
 """Run an experiment's conditions on common noise and write its files (no Hydra here).
 
 Files written to ``outdir``:
-  * ``summary.json``: config, per-condition per-agent statistics with 95% CIs and the
-    paired uncoupled - coupled comparison (deterministic bytes for a given config);
-  * ``run_info.json``: wall times, versions, device and precision (varies run to run);
-  * ``trajectories.npz``: every Trajectory field as ``<condition>_<field>``
-    (episodes, steps, agents), plus ``time`` (steps,) in seconds;
-  * ``observations``/``controls``/``goal_alignment``/``surprise`` figures (paper layout).
+  * ``summary.json``: config, per condition and agent the statistics with 95% CIs
+    (over steps and episodes, and per step), settling, diverged counts, and the
+    paired uncoupled - coupled comparison with sign and Wilcoxon tests (the same
+    bytes for the same config); ``summary.md``, the same as tables;
+  * ``run_info.json``: wall and compile times, versions, device, precision;
+  * ``trajectories.npz``: the kept episodes' Trajectory fields as
+    ``<condition>_<field>`` (kept, steps, agents), plus ``time`` (steps,) in seconds;
+  * ``episodes.npz``: every episode's summary as ``<condition>_<statistic>``;
+  * figures: the paper layout of one kept episode (``observations``, ``controls``,
+    ``goal_alignment``, ``surprise``), the Monte Carlo bands over time
+    (``mc_surprise``, ``mc_goal_alignment``, ``mc_position``, ``mc_control``) and the
+    paired differences (``mc_paired_differences``).
+  * ``mc_config.json`` and ``chunks/``: the resumable state (see :mod:`carx_jax.montecarlo`).
 """
 
 from __future__ import annotations
@@ -15,42 +22,29 @@ import logging
 import os
 import pathlib
 import platform
+import subprocess
 import time
 from typing import Any
 
 import jax
 import numpy as np
 
-from carx_jax import io, plots, stats
+from carx_jax import io, montecarlo, plots, stats
 from carx_jax.config import ExperimentConfig, to_dict
-from carx_jax.episode import episode_noise, rollout
 from carx_jax.types import Trajectory
 
 log = logging.getLogger(__name__)
 
 
-def run_conditions(cfg: ExperimentConfig) -> tuple[dict[str, Trajectory], dict[str, float]]:
-    """Every condition of ``cfg`` on the same noise; returns trajectories and wall times [s]."""
-    noise = episode_noise(cfg.seed, np.arange(cfg.episodes), cfg.steps, cfg.n_agents, cfg.dtype)
-    trajectories, seconds = {}, {}
-    for condition in cfg.conditions:
-        t0 = time.perf_counter()
-        traj = rollout(cfg.with_condition(condition), noise)
-        traj = Trajectory(*(np.asarray(f) for f in traj))  # waits for the device
-        seconds[condition] = time.perf_counter() - t0
-        log.info("%s: %d episodes x %d steps in %.2f s", condition, cfg.episodes, cfg.steps, seconds[condition])
-        trajectories[condition] = traj
-    return trajectories, seconds
-
-
 def environment_info() -> dict[str, Any]:
-    """What is needed to repeat a run: versions, device, precision."""
+    """What is needed to repeat a run: versions, commit, device, precision."""
     import carx_jax
 
     return {
         "carx_jax": carx_jax.__version__,
+        "git_commit": _git_commit(),
         "jax": jax.__version__,
-        "jaxlib": getattr(jax.lib, "__version__", None) or _version("jaxlib"),
+        "jaxlib": _version("jaxlib"),
         "numpy": np.__version__,
         "python": platform.python_version(),
         "devices": [str(d) for d in jax.devices()],
@@ -67,29 +61,74 @@ def _version(dist: str) -> str | None:
         return None
 
 
-def run(cfg: ExperimentConfig, outdir: str | os.PathLike) -> dict[str, Any]:
-    """Run ``cfg`` and write its files into ``outdir``; returns the summary."""
-    outdir = pathlib.Path(outdir)
-    t0 = time.perf_counter()
-    trajectories, seconds = run_conditions(cfg)
-    summary = {"config": to_dict(cfg), **stats.summarize(trajectories, cfg.agent.goal_mean)}
+def _git_commit() -> str | None:
+    """The source checkout's commit, when the package runs from one."""
+    here = pathlib.Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() or None if out.returncode == 0 else None
+
+
+def summarize(cfg: ExperimentConfig, results: dict[str, montecarlo.ConditionResult]) -> dict[str, Any]:
+    """summary.json's content: the config and the statistics of every condition."""
+    body = stats.summarize({c: (r.summaries, r.per_step) for c, r in results.items()})
+    return {"config": to_dict(cfg), **body}
+
+
+def write_outputs(cfg: ExperimentConfig, outdir: pathlib.Path, results, summary) -> None:
     io.write_json(outdir / "summary.json", summary)
+    with io.atomic_path(outdir / "summary.md") as tmp:
+        tmp.write_text(stats.summary_markdown(summary, title=f"carx-jax: {cfg.episodes} episodes per condition"))
     if cfg.output.trajectories:
-        arrays = {f"{c}_{f}": getattr(t, f) for c, t in trajectories.items() for f in Trajectory._fields}
+        arrays = {f"{c}_{f}": getattr(r.kept, f) for c, r in results.items() for f in Trajectory._fields}
         arrays["time"] = cfg.plant.step_seconds * np.arange(1, cfg.steps + 1)
         io.write_npz(outdir / "trajectories.npz", arrays)
+    if cfg.output.episode_stats:
+        arrays = {f"{c}_{k}": v for c, r in results.items() for k, v in r.summaries.items()}
+        io.write_npz(outdir / "episodes.npz", arrays)
     if cfg.output.figures:
+        common = dict(outdir=outdir, fmt=cfg.output.figure_format)
         plots.paper_figures(
-            trajectories,
+            {c: r.kept for c, r in results.items()},
             step_seconds=cfg.plant.step_seconds,
             goal_mean=cfg.agent.goal_mean,
             goal_var=cfg.agent.goal_var,
             u_limits=(cfg.plant.u_min, cfg.plant.u_max),
-            outdir=outdir,
             episode=cfg.output.figure_episode,
-            fmt=cfg.output.figure_format,
+            **common,
         )
-    info = {"seconds": {**seconds, "total": time.perf_counter() - t0}, "environment": environment_info()}
+        plots.mc_band_figures(
+            summary,
+            step_seconds=cfg.plant.step_seconds,
+            goal_mean=cfg.agent.goal_mean,
+            goal_var=cfg.agent.goal_var,
+            u_limits=(cfg.plant.u_min, cfg.plant.u_max),
+            **common,
+        )
+        if "coupled" in results and "uncoupled" in results:
+            plots.paired_difference_figure(results["coupled"].summaries, results["uncoupled"].summaries, **common)
+
+
+def run(cfg: ExperimentConfig, outdir: str | os.PathLike) -> dict[str, Any]:
+    """Run ``cfg`` (resumable in ``outdir``) and write its files there; returns the summary."""
+    outdir = pathlib.Path(outdir)
+    t0 = time.perf_counter()
+    results = montecarlo.run(cfg, run_dir=outdir)
+    summary = summarize(cfg, results)
+    write_outputs(cfg, outdir, results, summary)
+    first = next(iter(results.values()))
+    info = {
+        "seconds": {
+            "chunks": first.seconds,
+            "first_call_with_compile": first.compile_seconds,
+            "total": time.perf_counter() - t0,
+        },
+        "environment": environment_info(),
+    }
     io.write_json(outdir / "run_info.json", info)
     log.info("wrote %s (%.1f s in all)", outdir, info["seconds"]["total"])
     return summary

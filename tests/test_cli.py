@@ -21,7 +21,8 @@ def run_cli(tmp_path, *overrides, log_compiles=False):
 
 @pytest.mark.slow
 def test_cli_writes_summary_trajectories_and_figures(tmp_path):
-    out = run_cli(tmp_path, "episodes=8", "steps=12", log_compiles=True)
+    out = run_cli(tmp_path, "episodes=8", "steps=12", "mc.keep_trajectories=5", "mc.chunk_size=3",
+                  log_compiles=True)
     assert out.returncode == 0, out.stderr
     assert "Compiling" in out.stdout + out.stderr  # positive control for the no-compile test below
     run = tmp_path / "run"
@@ -33,14 +34,19 @@ def test_cli_writes_summary_trajectories_and_figures(tmp_path):
         s = cond["agents"][0]["mean_surprise"]
         assert s["ci95"][0] <= s["mean"] <= s["ci95"][1] and s["n"] == 8
     assert summary["config"]["episodes"] == 8
-    assert len(summary["paired_uncoupled_minus_coupled"]["agents"]) == 2
+    paired = summary["paired"]
+    assert (paired["first"], paired["second"]) == ("coupled", "uncoupled") and len(paired["agents"]) == 2
+    assert "## Paired" in (run / "summary.md").read_text()
     data = np.load(run / "trajectories.npz")
     for cond in ("coupled", "uncoupled"):
         for f in FIELDS:
-            assert data[f"{cond}_{f}"].shape == (8, 12, 2)
+            assert data[f"{cond}_{f}"].shape == (5, 12, 2)  # mc.keep_trajectories=5
     np.testing.assert_allclose(data["time"], 1.2 * np.arange(1, 13))
-    for name in ("observations", "controls", "goal_alignment", "surprise"):
-        assert (run / f"{name}.png").stat().st_size > 10_000
+    episodes = np.load(run / "episodes.npz")
+    assert episodes["coupled_mean_surprise"].shape == (8, 2) and episodes["uncoupled_finite"].shape == (8,)
+    for name in ("observations", "controls", "goal_alignment", "surprise", "mc_surprise", "mc_goal_alignment",
+                 "mc_position", "mc_control", "mc_paired_differences"):
+        assert (run / f"{name}.png").stat().st_size > 10_000, name
     info = json.loads((run / "run_info.json").read_text())
     assert info["environment"]["x64"] is True
     assert not list(run.glob(".*.tmp"))  # no temporary files left behind

@@ -19,7 +19,7 @@ def test_yaml_defaults_equal_dataclass_defaults():
 def test_paper_defaults():
     cfg = load_config()
     p, a = cfg.plant, cfg.agent
-    assert (cfg.steps, cfg.episodes, p.integrator, p.dt, p.substeps) == (90, 1000, "verlet", 0.01, 120)
+    assert (cfg.steps, cfg.episodes, p.integrator, p.dt, p.substeps) == (90, 10000, "verlet", 0.01, 120)
     assert (p.mass, p.damping, p.stiffness, p.obs_noise_var) == ((1.0, 1.0), (0.1, 0.1), (1.0, 1.0), 1e-5)
     assert (a.alpha0, a.beta0, a.eta, a.n_grid, a.goal_mean, a.goal_var) == (2.0, 3.0, 1e-3, 999, (1.0, 2.0), (1.0, 1.0))
     assert (a.memory_y, a.memory_u, a.memory_other_y, a.coupled, a.efe_form) == (2, 2, 2, True, "paper")

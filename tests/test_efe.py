@@ -50,9 +50,10 @@ def test_grid_values_equal_pointwise_formula(rng, form):
 
 def test_chosen_control_is_first_argmin(rng):
     d, j = 4, 2
-    grid = efe.control_grid(jnp.asarray(-2.0), jnp.asarray(1.0), 57)
+    limits = (jnp.asarray(-2.0), jnp.asarray(1.0))
+    grid = efe.control_grid(*limits, 57)
     p = efe.EFEParams(goal_mean=jnp.asarray(0.5), goal_var=jnp.asarray(1.0), eta=jnp.asarray(1e-3))
-    act = jax.jit(lambda b, x: efe.act(b, x, j, grid, p))
+    act = jax.jit(lambda b, x: efe.act(b, x, j, limits, p, n_grid=57))
     for _ in range(20):
         b, mu, lam = random_belief(rng, d)
         x0 = rng.standard_normal(d)
@@ -83,7 +84,8 @@ def test_grid_is_exactly_symmetric_and_holds_midpoint(n):
 def test_symmetric_tie_is_exact_and_lowest_index_wins(rng):
     """While past controls are 0 the control coefficients are exactly 0 and J is exactly symmetric."""
     d, j = 4, 2
-    grid = efe.control_grid(jnp.asarray(-1.0), jnp.asarray(1.0), 999)
+    limits = (jnp.asarray(-1.0), jnp.asarray(1.0))
+    grid = efe.control_grid(*limits, 999)
     # A belief whose variance scale is small, so the information gain pushes away from u = 0.
     b, _, _ = random_belief(rng, d, zero_block=[2, 3])
     b = b._replace(alpha=jnp.asarray(40.0), beta=jnp.asarray(0.5))
@@ -91,7 +93,7 @@ def test_symmetric_tie_is_exact_and_lowest_index_wins(rng):
     p = efe.EFEParams(goal_mean=jnp.asarray(1.0), goal_var=jnp.asarray(1.0), eta=jnp.asarray(1e-3))
     values = np.asarray(efe.efe_grid(b, jnp.asarray(x0), j, grid, p))
     np.testing.assert_array_equal(values, values[::-1])  # exact symmetry, to the bit
-    u, info = efe.act(b, jnp.asarray(x0), j, grid, p)
+    u, info = efe.act(b, jnp.asarray(x0), j, limits, p, n_grid=999)
     minima = np.flatnonzero(values == values.min())
     assert len(minima) == 2 and minima[0] + minima[1] == 998  # a genuine two-way tie
     assert int(info.index) == minima[0] and float(u) < 0

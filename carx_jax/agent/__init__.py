@@ -27,6 +27,7 @@ class AgentSpec(NamedTuple):
     n_grid: int
     efe_form: str
     terms: tuple[str, ...]
+    grid_search: str = "full"
 
 
 class AgentParams(NamedTuple):
@@ -50,7 +51,9 @@ def make_spec(cfg) -> AgentSpec:
         memory_other_y=a.memory_other_y,
         coupled=a.coupled,
     )
-    return AgentSpec(memory=mem, n_grid=a.n_grid, efe_form=a.efe_form, terms=a.efe_terms.names())
+    return AgentSpec(
+        memory=mem, n_grid=a.n_grid, efe_form=a.efe_form, terms=a.efe_terms.names(), grid_search=a.grid_search
+    )
 
 
 def make_params(cfg, dtype) -> AgentParams:
@@ -79,18 +82,22 @@ def init(spec: AgentSpec, params: AgentParams) -> NormalGamma:
     return jax.tree.map(lambda leaf: jnp.broadcast_to(leaf, (n,) + leaf.shape), one)
 
 
-def update(beliefs: NormalGamma, x: Array, y: Array) -> NormalGamma:
-    """Every agent's Normal-Gamma update with its regressor x[i] and reading y[i]."""
-    return jax.vmap(belief.update)(beliefs, x, y)
+def update(beliefs: NormalGamma, x: Array, y: Array) -> tuple[NormalGamma, Array]:
+    """Every agent's Normal-Gamma update with its regressor x[i] and reading y[i].
 
+    Returns the updated beliefs and the surprise -log p(y_i | x_i) under each agent's
+    predictive *before* the update, (agents,).
+    """
 
-def score(beliefs: NormalGamma, x: Array, y: Array) -> Array:
-    """Surprise -log p(y_i | x_i) under each agent's current predictive, (agents,)."""
-    return -jax.vmap(lambda b, xi, yi: belief.student_t_logpdf(yi, belief.predictive(b, xi)))(beliefs, x, y)
+    def one(b, xi, yi):
+        post, pred = belief.observe(b, xi, yi)
+        return post, -belief.student_t_logpdf(yi, pred)
+
+    return jax.vmap(one)(beliefs, x, y)
 
 
 def act(
-    spec: AgentSpec, params: AgentParams, grid: Array, beliefs: NormalGamma, x0: Array
+    spec: AgentSpec, params: AgentParams, limits: tuple[Array, Array], beliefs: NormalGamma, x0: Array
 ) -> tuple[Array, ActInfo]:
     """Each agent's MAP control over the grid; x0 has 0 in the current-control slot."""
     efe_params = EFEParams(
@@ -99,7 +106,15 @@ def act(
         eta=jnp.broadcast_to(params.eta, params.goal_mean.shape),
     )
     choose = lambda b, x, p: efe.act(  # noqa: E731
-        b, x, spec.memory.control_index, grid, p, form=spec.efe_form, terms=spec.terms
+        b,
+        x,
+        spec.memory.control_index,
+        limits,
+        p,
+        n_grid=spec.n_grid,
+        form=spec.efe_form,
+        terms=spec.terms,
+        search=spec.grid_search,
     )
     return jax.vmap(choose)(beliefs, x0, efe_params)
 
@@ -118,6 +133,5 @@ __all__ = [
     "make_params",
     "make_spec",
     "memory",
-    "score",
     "update",
 ]

@@ -16,8 +16,9 @@ r = x' Lambda^-1 x and the prediction error e = y - mu' x,
 
 so beta only ever grows (no cancellation of large quadratic forms), and Lambda
 is carried as its lower Cholesky factor L (Lambda = L L'), updated in place by a
-rank-one Cholesky update: no inverse of a growing matrix is ever formed, and
-Lambda stays symmetric positive definite by construction.
+rank-one Cholesky update in product form (:func:`chol_rank1_update`): no
+inverse of a growing matrix is ever formed, and Lambda stays symmetric positive
+definite by construction.
 
 The posterior predictive of y for a regressor x is Student-t with 2 alpha
 degrees of freedom, location mu' x and squared scale beta/alpha (1 + x' Lambda^-1 x)
@@ -29,9 +30,9 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
-from jax.scipy.linalg import solve_triangular
 from jax.scipy.special import gammaln
 
+from carx_jax import linalg
 from carx_jax.types import Array
 
 
@@ -62,58 +63,94 @@ def precision(belief: NormalGamma) -> Array:
     return belief.chol @ belief.chol.T
 
 
+def forward(chol: Array, b: Array) -> Array:
+    """L^-1 b by forward substitution, unrolled over the (small, static) dimension.
+
+    Written out rather than calling a triangular-solve kernel: under vmap this is a
+    handful of elementwise vector operations, where a batched LAPACK solve would be
+    one tiny library call per episode.
+    """
+    d = chol.shape[0]
+    out = []
+    for i in range(d):
+        acc = b[i]
+        for k in range(i):
+            acc = acc - chol[i, k] * out[k]
+        out.append(acc / chol[i, i])
+    return jnp.stack(out)
+
+
+def backward(chol: Array, b: Array) -> Array:
+    """L'^-1 b by back substitution (L lower triangular)."""
+    d = chol.shape[0]
+    out = [None] * d
+    for i in reversed(range(d)):
+        acc = b[i]
+        for k in range(i + 1, d):
+            acc = acc - chol[k, i] * out[k]
+        out[i] = acc / chol[i, i]
+    return jnp.stack(out)
+
+
 def solve(belief: NormalGamma, x: Array) -> Array:
-    """Lambda^-1 x by two triangular solves (x may be (D,) or (D, K))."""
-    w = solve_triangular(belief.chol, x, lower=True)
-    return solve_triangular(belief.chol.T, w, lower=False)
+    """Lambda^-1 x = L'^-1 L^-1 x."""
+    return backward(belief.chol, forward(belief.chol, x))
 
 
 def quad(belief: NormalGamma, x: Array) -> Array:
     """x' Lambda^-1 x = |L^-1 x|^2."""
-    w = solve_triangular(belief.chol, x, lower=True)
-    return jnp.dot(w, w)
+    w = forward(belief.chol, x)
+    return linalg.dot(w, w)
 
 
-def chol_rank1_update(chol: Array, x: Array) -> Array:
-    """Lower Cholesky factor of L L' + x x' (classic rank-one update, O(D^2)).
+def chol_rank1_update(chol: Array, x: Array, z: Array | None = None) -> Array:
+    """Lower Cholesky factor of L L' + x x', in product form: L' = L M.
 
-    Exact zeros are kept: where x and the matching column of L are zero, the
-    rotation is the identity (c = 1, s = 0), so a block-diagonal factor stays
+    With z = L^-1 x, L L' + x x' = L (I + z z') L', and the Cholesky factor M of
+    I + z z' is known in closed form: with t_0 = 1 and t_k = t_{k-1} + z_k^2,
+
+        M_kk = sqrt(t_k / t_{k-1}),   M_ik = z_i z_k / sqrt(t_k t_{k-1})  (i > k).
+
+    Every quantity is positive (no cancellation), and exact zeros are kept: where
+    z_k = 0, M's column k is the unit vector, so a block-diagonal L stays
     block-diagonal to the bit.
     """
-    d = chol.shape[0]
-    rows = jnp.arange(d)
-    for k in range(d):  # D is small and static: unrolled
-        lkk = chol[k, k]
-        r = jnp.sqrt(lkk * lkk + x[k] * x[k])
-        c = r / lkk
-        s = x[k] / lkk
-        below = rows > k
-        col = jnp.where(below, (chol[:, k] + s * x) / c, chol[:, k]).at[k].set(r)
-        x = jnp.where(below, c * x - s * col, x)
-        chol = chol.at[:, k].set(col)
-    return chol
+    z = forward(chol, x) if z is None else z
+    t = 1.0 + jnp.cumsum(z * z)
+    t_prev = jnp.concatenate([jnp.ones((1,), t.dtype), t[:-1]])
+    lower = jnp.tril(z[:, None] * (z / jnp.sqrt(t * t_prev))[None, :], k=-1)
+    m = lower + jnp.diag(jnp.sqrt(t / t_prev))
+    return linalg.matmul(chol, m)
 
 
 def update(belief: NormalGamma, x: Array, y: Array) -> NormalGamma:
     """Posterior after observing y with regressor x (exact conjugate update)."""
-    gain = solve(belief, x)
-    r = jnp.dot(x, gain)
-    err = y - jnp.dot(belief.mean, x)
+    return observe(belief, x, y)[0]
+
+
+def observe(belief: NormalGamma, x: Array, y: Array) -> tuple[NormalGamma, Predictive]:
+    """The predictive of y before the update, and the updated belief, sharing one solve."""
+    z = forward(belief.chol, x)
+    r = linalg.dot(z, z)
+    gain = backward(belief.chol, z)
+    loc = linalg.dot(belief.mean, x)
+    err = y - loc
     denom = 1.0 + r
-    return NormalGamma(
+    pred = Predictive(dof=2.0 * belief.alpha, loc=loc, scale2=belief.beta / belief.alpha * denom)
+    post = NormalGamma(
         mean=belief.mean + gain * (err / denom),
-        chol=chol_rank1_update(belief.chol, x),
+        chol=chol_rank1_update(belief.chol, x, z),
         alpha=belief.alpha + 0.5,
         beta=belief.beta + 0.5 * err * err / denom,
     )
+    return post, pred
 
 
 def predictive(belief: NormalGamma, x: Array) -> Predictive:
     """Student-t predictive of y for regressor x."""
     return Predictive(
         dof=2.0 * belief.alpha,
-        loc=jnp.dot(belief.mean, x),
+        loc=linalg.dot(belief.mean, x),
         scale2=belief.beta / belief.alpha * (1.0 + quad(belief, x)),
     )
 

@@ -28,9 +28,11 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
+from carx_jax import linalg
 from carx_jax.agent import belief as ng
 from carx_jax.types import Array
 
@@ -60,12 +62,10 @@ def grid_unit(n: int) -> np.ndarray:
     return (2.0 * i - (n - 1)) / (n - 1)
 
 
-def control_grid(u_min: Array, u_max: Array, n: int, dtype=None) -> Array:
+def control_grid(u_min: Array, u_max: Array, n: int) -> Array:
     """u_i = c + h t_i with c the midpoint and h the half-width of [u_min, u_max]."""
-    dtype = dtype if dtype is not None else jnp.result_type(u_min)
-    c = 0.5 * (u_max + u_min)
-    h = 0.5 * (u_max - u_min)
-    return c + h * jnp.asarray(grid_unit(n), dtype=dtype)
+    dtype = jnp.result_type(u_min)
+    return 0.5 * (u_max + u_min) + 0.5 * (u_max - u_min) * jnp.asarray(grid_unit(n), dtype=dtype)
 
 
 def efe_grid(
@@ -79,12 +79,7 @@ def efe_grid(
     terms: tuple[str, ...] = TERMS,
 ) -> Array:
     """J(u) at every grid point, from the scalar (affine/quadratic in u) form."""
-    w = ng.solve(belief, x0)
-    ej = jnp.zeros_like(x0).at[j].set(1.0)
-    p_jj = ng.quad(belief, ej)
-    m = jnp.dot(belief.mean, x0) + belief.mean[j] * grid
-    q = jnp.dot(x0, w) + 2.0 * w[j] * grid + p_jj * grid * grid
-    return efe_from_moments(m, q, belief, params, form=form, terms=terms, u=grid)
+    return efe_at(moments(belief, x0, j), grid, belief, params, form=form, terms=terms)
 
 
 def efe_from_moments(m, q, belief, params: EFEParams, *, form, terms, u) -> Array:
@@ -102,20 +97,136 @@ def efe_from_moments(m, q, belief, params: EFEParams, *, form, terms, u) -> Arra
     return total
 
 
+class Moments(NamedTuple):
+    """The scalars that fix J over the whole grid: m(u) = m0 + s u, q(u) = q0 + 2 w u + p u^2."""
+
+    m0: Array
+    s: Array
+    q0: Array
+    w: Array
+    p: Array
+
+
+def moments(belief: ng.NormalGamma, x0: Array, j: int) -> Moments:
+    """With f = L^-1 x0 and g = L^-1 e_j: q0 = |f|^2, w = e_j' Lambda^-1 x0 = f.g, p = |g|^2."""
+    ej = jnp.zeros_like(x0).at[j].set(1.0)
+    fg = ng.forward(belief.chol, jnp.stack([x0, ej], axis=1))  # one substitution, two right-hand sides
+    f, g = fg[:, 0], fg[:, 1]
+    return Moments(
+        m0=linalg.dot(belief.mean, x0), s=belief.mean[j], q0=linalg.dot(f, f), w=linalg.dot(f, g), p=linalg.dot(g, g)
+    )
+
+
+def efe_at(mom: Moments, u: Array, belief, params: EFEParams, *, form, terms) -> Array:
+    """J at the controls u (any shape), from the moments."""
+    m = mom.m0 + mom.s * u
+    q = mom.q0 + 2.0 * mom.w * u + mom.p * u * u
+    return efe_from_moments(m, q, belief, params, form=form, terms=terms, u=u)
+
+
+def stationary_cubic(mom: Moments, belief, params: EFEParams, *, form, terms) -> Array:
+    """Coefficients (c3, c2, c1, c0) of (q(u) + 1) J'(u), whose real roots are J's stationary points.
+
+    With J = A (d + s u)^2 + B (q + 1) - C ln(q + 1) + E u^2 (d = m0 - m*, each of
+    A, B, C, E zero when its term is off): (q+1) J' = L(u) (q(u)+1) - 2C (w + p u),
+    L(u) = 2(A s d + B w) + 2(A s^2 + B p + E) u.
+    """
+    scale = 1.0 if form == "paper" else 2.0
+    zero = jnp.zeros_like(mom.m0)
+    a = scale / (2.0 * params.goal_var) if "goal" in terms else zero
+    b = scale * belief.beta / (belief.alpha - 1.0) / (2.0 * params.goal_var) if "variance" in terms else zero
+    c = scale * 0.5 if "info_gain" in terms else zero
+    e = 0.5 * params.eta if "control_prior" in terms else zero
+    d = mom.m0 - params.goal_mean
+    l0 = 2.0 * (a * mom.s * d + b * mom.w)
+    l1 = 2.0 * (a * mom.s * mom.s + b * mom.p + e)
+    q0, q1, q2 = mom.q0 + 1.0, 2.0 * mom.w, mom.p
+    return jnp.stack([l1 * q2, l0 * q2 + l1 * q1, l0 * q1 + l1 * q0 - 2.0 * c * mom.p, l0 * q0 - 2.0 * c * mom.w])
+
+
+def _horner(coef: Array, u: Array) -> Array:
+    return ((coef[0] * u + coef[1]) * u + coef[2]) * u + coef[3]
+
+
+def grid_value(index: Array, u_min: Array, u_max: Array, n: int) -> Array:
+    """The grid point of an index, to the bit the same as ``control_grid(u_min, u_max, n)[index]``."""
+    # A lookup in the same constant table as control_grid (XLA may turn a division by a
+    # constant into a multiplication by its reciprocal, which is not the same to the bit).
+    t = jnp.asarray(grid_unit(n), dtype=jnp.result_type(u_min))[index]
+    return 0.5 * (u_max + u_min) + 0.5 * (u_max - u_min) * t
+
+
+def candidate_indices(coef: Array, lo: Array, hi: Array, n: int) -> Array:
+    """Grid indices that must hold the grid argmin: the ends, and +-2 cells around each
+    real root of the cubic in [lo, hi].
+
+    If J(u_i) is no larger than at both neighbours, the continuous J has a local
+    minimum, hence a root of J', strictly between u_{i-1} and u_{i+1}. The roots are
+    bracketed on the (at most three) intervals where the cubic is monotone, split
+    at the roots of its derivative, and located by bisection to well under a cell;
+    the +-2 margin absorbs what is left.
+    """
+    da, db, dc = 3.0 * coef[0], 2.0 * coef[1], coef[2]  # c'(u) = da u^2 + db u + dc
+    disc = db * db - 4.0 * da * dc
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    qq = -0.5 * (db + jnp.where(db >= 0, sq, -sq))
+    r1 = jnp.where(disc >= 0, qq / da, lo)
+    r2 = jnp.where(disc >= 0, dc / qq, lo)
+    r1, r2 = (jnp.clip(jnp.nan_to_num(r, nan=lo, posinf=hi, neginf=lo), lo, hi) for r in (r1, r2))
+    c_lo, c_hi = jnp.minimum(r1, r2), jnp.maximum(r1, r2)
+    iters = int(np.ceil(np.log2(n))) + 2  # final bracket: under a quarter of a cell
+    cell = (hi - lo) / (n - 1)
+    offsets = jnp.arange(-2, 3, dtype=jnp.int32)
+    out = [jnp.asarray([0, n - 1], jnp.int32)]
+    # The three monotone pieces are handled as separate scalar chains (not a stacked
+    # axis of length 3), which XLA fuses into far fewer, denser loops.
+    for a, b in ((lo, c_lo), (c_lo, c_hi), (c_hi, hi)):
+        f_a = _horner(coef, a)
+        bracket = f_a * _horner(coef, b) <= 0.0
+        rising = f_a <= 0.0
+        for _ in range(iters):
+            mid = 0.5 * (a + b)
+            go_right = (_horner(coef, mid) <= 0.0) == rising
+            a, b = jnp.where(go_right, mid, a), jnp.where(go_right, b, mid)
+        centre = jnp.where(bracket, jnp.round((0.5 * (a + b) - lo) / cell), 0.0).astype(jnp.int32)
+        out.append(centre + offsets)
+    return jnp.clip(jnp.concatenate(out), 0, n - 1)
+
+
 def act(
     belief: ng.NormalGamma,
     x0: Array,
     j: int,
-    grid: Array,
+    limits: tuple[Array, Array],
     params: EFEParams,
     *,
+    n_grid: int,
     form: str = "paper",
     terms: tuple[str, ...] = TERMS,
+    search: str = "full",
 ) -> tuple[Array, ActInfo]:
-    """MAP control u* = argmin_grid J (lowest index on ties) and its one-step prediction."""
-    values = efe_grid(belief, x0, j, grid, params, form=form, terms=terms)
-    index = jnp.argmin(values)
-    u = grid[index]
-    x = x0.at[j].set(u)
-    pred_var = belief.beta / (belief.alpha - 1.0) * (ng.quad(belief, x) + 1.0)
-    return u, ActInfo(index=index, pred_mean=jnp.dot(belief.mean, x), pred_var=pred_var, efe=values[index])
+    """MAP control u* = argmin_grid J (lowest index on ties) and its one-step prediction.
+
+    ``search="full"`` scores every grid point; ``"stationary"`` scores only the
+    candidates of :func:`candidate_indices` (the ends and the cells around J's
+    stationary points) with the same per-point arithmetic, and picks the same point.
+    """
+    mom = moments(belief, x0, j)
+    u_min, u_max = limits
+    n = n_grid
+    if search == "full":
+        grid = control_grid(u_min, u_max, n)
+        values = efe_at(mom, grid, belief, params, form=form, terms=terms)
+        index = jnp.argmin(values)  # the first minimum: the lowest index wins a tie
+        u, best = grid[index], values[index]
+    elif search == "stationary":
+        coef = stationary_cubic(mom, belief, params, form=form, terms=terms)
+        cand = candidate_indices(coef, u_min, u_max, n)
+        values = efe_at(mom, grid_value(cand, u_min, u_max, n), belief, params, form=form, terms=terms)
+        best = jnp.min(values)
+        index = jnp.min(jnp.where(values == best, cand, n))  # lowest index among the minima
+        u = grid_value(index, u_min, u_max, n)
+    else:
+        raise ValueError(f"agent.grid_search = {search!r}: must be one of full, stationary")
+    pred_var = belief.beta / (belief.alpha - 1.0) * (mom.q0 + 2.0 * mom.w * u + mom.p * u * u + 1.0)
+    return u, ActInfo(index=index, pred_mean=mom.m0 + mom.s * u, pred_var=pred_var, efe=best)

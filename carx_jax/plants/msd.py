@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import expm
 
+from carx_jax import linalg
 from carx_jax.types import Array
 
 
@@ -162,7 +163,7 @@ def init(params: MSDParams) -> Array:
 def step(step_params: MSDStep, state: Array, u: Array) -> Array:
     """One agent step: the control is clamped to [u_min, u_max] and held over all substeps."""
     u = jnp.clip(u, step_params.u_min, step_params.u_max)
-    return step_params.phi @ state + step_params.gamma @ u
+    return linalg.matvec(step_params.phi, state) + linalg.matvec(step_params.gamma, u)
 
 
 def step_loop(params: MSDParams, state: Array, u: Array, *, integrator: str, substeps: int) -> Array:

@@ -1,0 +1,350 @@
+"""Monte Carlo runs of any size: chunked, memory-bounded, resumable, sharded.
+
+Episodes run in chunks of ``mc.chunk_size`` through one compiled function that
+runs every condition on the same noise (the last chunk is padded to the same
+shape). Of every episode we keep a per-episode
+summary (:data:`EPISODE_FIELDS`), and per step the sums and sums of squares of
+:data:`STEP_FIELDS` over finite episodes, accumulated *sequentially in episode
+order* so that the result does not depend on the chunk size, to the bit. Full
+trajectories are kept only for the first ``mc.keep_trajectories`` episodes.
+
+With a run folder, every completed chunk is written atomically to
+``chunks/chunk_<i>.npz`` (per condition: its summaries, its kept trajectories
+and the accumulator state after it); running again on the same folder loads the
+complete chunks and continues, and ends with the same numbers as an
+uninterrupted run. A folder whose saved config (``mc_config.json``) differs from
+the current one, in anything that changes results, is refused.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import math
+import pathlib
+import sys
+import time
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from carx_jax import io
+from carx_jax.config import ExperimentConfig, to_dict
+from carx_jax.episode import BATCH_MULTIPLE, EpisodeSpec, make_episode, make_params, make_spec
+from carx_jax.episode import _noise as draw_noise
+from carx_jax.types import Array, Trajectory
+
+log = logging.getLogger(__name__)
+
+EPISODE_FIELDS = ("mean_surprise", "mean_goal_nll", "final_position", "final_error", "final_control", "settle_step")
+STEP_FIELDS = {"surprise": "surprise", "goal_nll": "goal_nll", "position": "z", "control": "u"}
+# Config entries that do not change any number of a run (a resumed run may differ in them).
+_NOT_IN_FINGERPRINT = {"output", ("mc", "progress"), ("mc", "log_every_s"), ("mc", "shard")}
+
+
+class RunFolderError(RuntimeError):
+    """The run folder cannot be used for this config (mismatch, or unreadable)."""
+
+
+class ConditionResult(NamedTuple):
+    """Everything kept of one condition's episodes."""
+
+    summaries: dict[str, np.ndarray]  # EPISODE_FIELDS -> (episodes, agents); "finite" -> (episodes,)
+    per_step: dict[str, dict[str, np.ndarray]]  # STEP_FIELDS -> {"s1", "s2": (steps, agents), "n": (steps,)}
+    kept: Trajectory  # (keep, steps, agents)
+    seconds: float  # wall time of the chunks run now, all conditions together
+    compile_seconds: float  # of which the first call (compilation and one chunk)
+
+
+# --------------------------------------------------------------------------- per-episode summary (JAX)
+
+
+def episode_summary(traj: Trajectory, goal_mean: Array, settle_tol: Array) -> dict[str, Array]:
+    """Per-episode summary of one episode's Trajectory (steps, agents).
+
+    ``settle_step`` is the 1-based step k from which |y_j - m*| < tol for every j >= k
+    (-1 when the last reading is outside the tolerance); ``finite`` is False when any
+    recorded value is not finite (a diverged episode).
+    """
+    steps = traj.y.shape[0]
+    inside = jnp.abs(traj.y - goal_mean) < settle_tol
+    trailing = jnp.sum(jnp.cumprod(inside[::-1], axis=0), axis=0)  # steps inside the band at the end
+    settle = jnp.where(trailing > 0, steps - trailing + 1, -1).astype(jnp.int32)
+    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(f)) for f in traj]))
+    return {
+        "mean_surprise": sequential_sum(traj.surprise) / steps,
+        "mean_goal_nll": sequential_sum(traj.goal_nll) / steps,
+        "final_position": traj.z[-1],
+        "final_error": jnp.abs(traj.z[-1] - goal_mean),
+        "final_control": traj.u[-1],
+        "settle_step": settle,
+        "finite": finite,
+    }
+
+
+def sequential_sum(x: Array) -> Array:
+    """Sum over the leading axis, one element after the other.
+
+    ``jnp.sum`` under vmap lets XLA reorder the additions depending on the batch
+    size; a scan of elementwise additions fixes the order.
+    """
+    return jax.lax.scan(lambda acc, row: (acc + row, None), jnp.zeros_like(x[0]), x)[0]
+
+
+@functools.lru_cache(maxsize=32)
+def chunk_function(specs: tuple[EpisodeSpec, ...], n_devices: int):
+    """Jitted ``(params, seed, ids, settle_tol) -> [(Trajectory, summaries)] per spec``.
+
+    Every condition of a chunk runs in one compiled function on the same noise, drawn
+    inside from ``fold_in(key(seed), id)``: one compilation serves all conditions, and
+    nothing but the episode ids crosses to the device.
+    """
+    episodes = [make_episode(spec) for spec in specs]
+    steps, n_agents, dtype = specs[0].steps, specs[0].agent.memory.n_agents, specs[0].dtype
+
+    def run(params, seed, ids, settle_tol):
+        noise = draw_noise(seed, ids, steps, n_agents).astype(dtype)
+        if n_devices > 1:
+            mesh = jax.sharding.Mesh(np.asarray(jax.local_devices()[:n_devices]), ("episodes",))
+            noise = jax.lax.with_sharding_constraint(
+                noise, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("episodes"))
+            )
+        out = []
+        for episode, p in zip(episodes, params):
+            traj = jax.vmap(episode, in_axes=(None, 0))(p, noise)
+            summ = jax.vmap(episode_summary, in_axes=(0, None, None))(traj, p.agent.goal_mean, settle_tol)
+            out.append((traj, summ))
+        return out
+
+    return jax.jit(run)
+
+
+# --------------------------------------------------------------------------- per-step accumulation (host)
+
+
+class StepAccumulator:
+    """Per-step sums over finite episodes, added one episode at a time in episode order."""
+
+    def __init__(self, steps: int, agents: int):
+        self.s1 = {f: np.zeros((steps, agents)) for f in STEP_FIELDS}
+        self.s2 = {f: np.zeros((steps, agents)) for f in STEP_FIELDS}
+        self.n = np.zeros((steps,), np.int64)
+
+    @np.errstate(over="ignore")
+    def add(self, traj: Trajectory, finite: np.ndarray) -> None:
+        keep = finite[:, None, None]
+        for name, attr in STEP_FIELDS.items():  # (finite but huge values may still overflow s2: inf, not NaN)
+            x = np.where(keep, np.asarray(getattr(traj, attr), np.float64), 0.0)
+            # cumsum is a sequential sum: the same additions in the same order whatever the chunking
+            self.s1[name] = np.cumsum(np.concatenate([self.s1[name][None], x]), axis=0)[-1]
+            self.s2[name] = np.cumsum(np.concatenate([self.s2[name][None], x * x]), axis=0)[-1]
+        self.n = self.n + int(finite.sum())
+
+    def state(self) -> dict[str, np.ndarray]:
+        out = {"acc_n": self.n}
+        for f in STEP_FIELDS:
+            out[f"acc_s1_{f}"], out[f"acc_s2_{f}"] = self.s1[f], self.s2[f]
+        return out
+
+    def load(self, data) -> None:
+        self.n = np.asarray(data["acc_n"])
+        for f in STEP_FIELDS:
+            self.s1[f], self.s2[f] = np.asarray(data[f"acc_s1_{f}"]), np.asarray(data[f"acc_s2_{f}"])
+
+    def result(self) -> dict[str, dict[str, np.ndarray]]:
+        return {f: {"s1": self.s1[f], "s2": self.s2[f], "n": self.n} for f in STEP_FIELDS}
+
+
+# --------------------------------------------------------------------------- progress
+
+
+class Progress:
+    """A progress bar on a terminal, periodic log lines otherwise (``mc.progress``)."""
+
+    def __init__(self, total: int, mode: str = "auto", every_s: float = 10.0, stream=None):
+        self.total, self.every_s = total, every_s
+        self.stream = stream if stream is not None else sys.stderr
+        if mode == "auto":
+            mode = "bar" if getattr(self.stream, "isatty", lambda: False)() else "log"
+        self.mode = mode
+        self.done, self.rate_done = 0, 0
+        self.t0 = self.t_rate = self.t_last = time.perf_counter()
+
+    def start_rate(self) -> None:
+        """Count throughput from now on (after loading chunks and compiling)."""
+        self.t_rate, self.rate_done = time.perf_counter(), self.done
+
+    def update(self, n: int, label: str) -> None:
+        self.done += n
+        now = time.perf_counter()
+        rate = (self.done - self.rate_done) / max(now - self.t_rate, 1e-9)
+        left = (self.total - self.done) / rate if rate > 0 else float("nan")
+        text = f"{label}: {self.done}/{self.total} episodes, {rate:,.0f} episodes/s, {left:,.1f} s left"
+        if self.mode == "bar":
+            width = 30
+            fill = int(width * self.done / max(self.total, 1))
+            self.stream.write(f"\r[{'#' * fill}{'.' * (width - fill)}] {text}   ")
+            if self.done >= self.total:
+                self.stream.write("\n")
+            self.stream.flush()
+        elif self.mode == "log" and (now - self.t_last >= self.every_s or self.done >= self.total):
+            log.info(text)
+            self.t_last = now
+
+
+# --------------------------------------------------------------------------- run folder
+
+
+def fingerprint(cfg: ExperimentConfig) -> dict[str, Any]:
+    """The part of a config that decides a run's numbers."""
+    data = to_dict(cfg)
+    for key in _NOT_IN_FINGERPRINT:
+        if isinstance(key, tuple):
+            data[key[0]].pop(key[1], None)
+        else:
+            data.pop(key, None)
+    return data
+
+
+def _diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff_keys(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else k)
+        return out
+    return [] if a == b else [f"{prefix} (folder: {a!r}, now: {b!r})"]
+
+
+def claim_folder(run_dir: pathlib.Path, cfg: ExperimentConfig) -> None:
+    """Record the config in a new run folder, or check it against the recorded one."""
+    path = run_dir / "mc_config.json"
+    want = fingerprint(cfg)
+    if path.exists():
+        try:
+            have = json.loads(path.read_text())
+        except (OSError, ValueError) as err:
+            raise RunFolderError(f"{path} is unreadable ({err}); use a new folder") from None
+        diff = _diff_keys(have, want)
+        if diff:
+            raise RunFolderError(
+                f"{run_dir} holds a run with another config; refusing to mix results. Differs in: "
+                + "; ".join(diff)
+                + ". Use a new folder (hydra.run.dir=...) or the folder's settings."
+            )
+    else:
+        io.write_json(path, want)
+
+
+def _chunk_path(run_dir: pathlib.Path, index: int) -> pathlib.Path:
+    return run_dir / "chunks" / f"chunk_{index:06d}.npz"
+
+
+def _load_chunk(path: pathlib.Path) -> dict[str, np.ndarray] | None:
+    try:
+        with np.load(path) as data:
+            return {k: data[k] for k in data.files}
+    except (OSError, ValueError, EOFError, KeyError):
+        log.warning("chunk file %s is unreadable; it will be run again", path)
+        return None
+
+
+# --------------------------------------------------------------------------- the chunk loop
+
+
+def padded_chunk(chunk_size: int, n_devices: int) -> int:
+    """Compiled batch size: chunk_size rounded up to a multiple of 8 per device."""
+    mult = BATCH_MULTIPLE * n_devices
+    return -(-chunk_size // mult) * mult
+
+
+def local_devices(cfg: ExperimentConfig) -> int:
+    return jax.local_device_count() if cfg.mc.shard else 1
+
+
+def run(cfg: ExperimentConfig, run_dir=None) -> dict[str, ConditionResult]:
+    """All ``cfg.episodes`` episodes of every condition, chunk by chunk, on common noise.
+
+    With ``run_dir`` every completed chunk is saved, and a second call on the same
+    folder continues from the saved chunks (see the module docstring).
+    """
+    conditions = cfg.conditions
+    cfgs = [cfg.with_condition(c) for c in conditions]
+    specs = tuple(make_spec(c) for c in cfgs)
+    params = [make_params(c) for c in cfgs]
+    n_dev = local_devices(cfg)
+    size, batch = cfg.mc.chunk_size, padded_chunk(cfg.mc.chunk_size, n_dev)
+    n_chunks = math.ceil(cfg.episodes / size)
+    keep = min(cfg.mc.keep_trajectories, cfg.episodes)
+    tol = jnp.asarray(cfg.stats.settle_tol, cfg.dtype)
+    seed = jnp.uint32(cfg.seed)
+    accs = {c: StepAccumulator(cfg.steps, cfg.n_agents) for c in conditions}
+    parts: dict[str, list] = {c: [] for c in conditions}
+    kept: dict[str, list] = {c: [] for c in conditions}
+    progress = Progress(cfg.episodes, cfg.mc.progress, cfg.mc.log_every_s)
+    label = " + ".join(conditions)
+    if run_dir is not None:
+        run_dir = pathlib.Path(run_dir)
+        claim_folder(run_dir, cfg)
+
+    first = 0
+    if run_dir is not None:  # resume: the complete chunks, in order, up to the first missing one
+        while first < n_chunks and (path := _chunk_path(run_dir, first)).exists():
+            data = _load_chunk(path)
+            if data is None:
+                break
+            for c in conditions:
+                parts[c].append({k: data[f"{c}/{k}"] for k in (*EPISODE_FIELDS, "finite")})
+                kept[c].append(Trajectory(*(data[f"{c}/kept_{f}"] for f in Trajectory._fields)))
+                accs[c].load({k.split("/", 1)[1]: v for k, v in data.items() if k.startswith(f"{c}/acc_")})
+            progress.update(int(data["episodes"][1] - data["episodes"][0]), f"{label} (loaded)")
+            first += 1
+        if first:
+            log.info("loaded %d of %d chunks from %s", first, n_chunks, run_dir)
+
+    fn = chunk_function(specs, n_dev)
+    compile_seconds = 0.0
+    t0 = time.perf_counter()
+    for index in range(first, n_chunks):
+        lo, hi = index * size, min((index + 1) * size, cfg.episodes)
+        ids = np.arange(lo, lo + batch)
+        ids[hi - lo :] = hi - 1  # pad with the last episode; the extra rows are dropped
+        tc = time.perf_counter()
+        out = fn(params, seed, jnp.asarray(ids, jnp.uint32), tol)
+        record: dict[str, np.ndarray] = {"episodes": np.asarray([lo, hi])}
+        n_keep = max(0, min(keep, hi) - lo)
+        for c, (traj, summ) in zip(conditions, out):
+            traj = Trajectory(*(np.asarray(f)[: hi - lo] for f in traj))
+            summ = {k: np.asarray(v)[: hi - lo] for k, v in summ.items()}
+            accs[c].add(traj, summ["finite"])
+            kept_part = Trajectory(*(f[:n_keep] for f in traj))
+            parts[c].append(summ)
+            kept[c].append(kept_part)
+            record.update({f"{c}/{k}": v for k, v in summ.items()})
+            record.update({f"{c}/kept_{f}": getattr(kept_part, f) for f in Trajectory._fields})
+            record.update({f"{c}/{k}": v for k, v in accs[c].state().items()})
+        if index == first:
+            compile_seconds = time.perf_counter() - tc  # the first call compiles (or loads the cache)
+            progress.start_rate()
+        if run_dir is not None:
+            io.write_npz(_chunk_path(run_dir, index), record)
+        progress.update(hi - lo, label)
+    seconds = time.perf_counter() - t0
+
+    results = {}
+    for c in conditions:
+        summaries = {k: np.concatenate([p[k] for p in parts[c]]) for k in (*EPISODE_FIELDS, "finite")}
+        results[c] = ConditionResult(
+            summaries=summaries,
+            per_step=accs[c].result(),
+            kept=Trajectory(*(np.concatenate([getattr(k, f) for k in kept[c]]) for f in Trajectory._fields)),
+            seconds=seconds,
+            compile_seconds=compile_seconds,
+        )
+        log.info("%s: %d episodes, %d diverged", c, cfg.episodes, int((~summaries["finite"]).sum()))
+    log.info(
+        "%d chunks run in %.2f s (first call, with compilation: %.2f s)", n_chunks - first, seconds, compile_seconds
+    )
+    return results

@@ -1,0 +1,185 @@
+"""Monte Carlo engine: chunk invariance, resume, folder checks, summaries, sharding."""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import carx_jax
+from carx_jax import montecarlo as mc
+from carx_jax.types import Trajectory
+
+STEPS = 30
+BASE = carx_jax.ExperimentConfig(episodes=45, steps=STEPS)
+BASE = dataclasses.replace(
+    BASE,
+    agent=dataclasses.replace(BASE.agent, grid_search="stationary"),
+    mc=dataclasses.replace(BASE.mc, chunk_size=16, keep_trajectories=45, progress="off"),
+)
+
+
+def with_mc(cfg, **kw):
+    return dataclasses.replace(cfg, mc=dataclasses.replace(cfg.mc, **kw))
+
+
+def assert_identical(a, b):
+    assert a.keys() == b.keys()
+    for c in a:
+        for k in a[c].summaries:
+            np.testing.assert_array_equal(a[c].summaries[k], b[c].summaries[k], err_msg=f"{c} {k}")
+        for f in a[c].per_step:
+            for k in ("s1", "s2", "n"):
+                np.testing.assert_array_equal(a[c].per_step[f][k], b[c].per_step[f][k], err_msg=f"{c} {f} {k}")
+        for f in Trajectory._fields:
+            np.testing.assert_array_equal(getattr(a[c].kept, f), getattr(b[c].kept, f))
+
+
+@pytest.fixture(scope="module")
+def reference():
+    return mc.run(BASE)
+
+
+def test_results_are_bit_identical_for_any_chunk_size(reference):
+    for size in (1, 7, 45, 100):
+        assert_identical(reference, mc.run(with_mc(BASE, chunk_size=size)))
+
+
+def test_chunked_run_equals_one_rollout(reference):
+    """The chunked engine gives the rollout's numbers, and its summaries follow from them."""
+    for cond in BASE.conditions:
+        traj = carx_jax.simulate(BASE.with_condition(cond))
+        kept = reference[cond].kept
+        for f in Trajectory._fields:
+            np.testing.assert_array_equal(getattr(kept, f), np.asarray(getattr(traj, f)))
+        s = reference[cond].summaries
+        z, u, y = np.asarray(traj.z), np.asarray(traj.u), np.asarray(traj.y)
+        goal = np.asarray(BASE.agent.goal_mean)
+        np.testing.assert_allclose(s["mean_surprise"], np.asarray(traj.surprise).mean(axis=1), rtol=1e-13)
+        np.testing.assert_allclose(s["mean_goal_nll"], np.asarray(traj.goal_nll).mean(axis=1), rtol=1e-13)
+        np.testing.assert_array_equal(s["final_position"], z[:, -1])
+        np.testing.assert_array_equal(s["final_control"], u[:, -1])
+        np.testing.assert_allclose(s["final_error"], np.abs(z[:, -1] - goal), rtol=1e-15)
+        inside = np.abs(y - goal) < BASE.stats.settle_tol
+        for e in range(BASE.episodes):
+            for i in range(2):
+                bad = np.flatnonzero(~inside[e, :, i])
+                want = 1 if bad.size == 0 else (bad[-1] + 2 if bad[-1] + 1 < STEPS else -1)
+                assert s["settle_step"][e, i] == want
+        ps = reference[cond].per_step
+        np.testing.assert_allclose(ps["position"]["s1"], z.sum(axis=0), rtol=1e-12)
+        np.testing.assert_allclose(ps["control"]["s2"], (u * u).sum(axis=0), rtol=1e-12)
+        np.testing.assert_array_equal(ps["surprise"]["n"], np.full(STEPS, BASE.episodes))
+
+
+def test_only_the_first_episodes_keep_trajectories():
+    r = mc.run(with_mc(BASE, keep_trajectories=3))
+    assert r["coupled"].kept.y.shape == (3, STEPS, 2)
+    assert r["coupled"].summaries["mean_surprise"].shape == (45, 2)
+
+
+class Interrupt(Exception):
+    pass
+
+
+def test_resume_after_interrupt_gives_the_uninterrupted_numbers(tmp_path, reference, monkeypatch):
+    real_update = mc.Progress.update
+    calls = {"n": 0}
+
+    def failing_update(self, n, label):
+        calls["n"] += 1
+        if calls["n"] == 2:  # after the second chunk has been written
+            raise Interrupt
+        real_update(self, n, label)
+
+    monkeypatch.setattr(mc.Progress, "update", failing_update)
+    with pytest.raises(Interrupt):
+        mc.run(BASE, run_dir=tmp_path)
+    monkeypatch.setattr(mc.Progress, "update", real_update)
+    chunks = sorted(p.name for p in (tmp_path / "chunks").iterdir())
+    assert chunks == ["chunk_000000.npz", "chunk_000001.npz"]
+    loaded = []
+    monkeypatch.setattr(mc, "_load_chunk", lambda path, f=mc._load_chunk: loaded.append(path.name) or f(path))
+    assert_identical(reference, mc.run(BASE, run_dir=tmp_path))
+    assert loaded == chunks  # continued from the saved chunks instead of starting over
+    assert len(list((tmp_path / "chunks").iterdir())) == 3
+
+
+def test_corrupt_chunk_is_run_again(tmp_path, reference):
+    mc.run(BASE, run_dir=tmp_path)
+    (tmp_path / "chunks" / "chunk_000001.npz").write_bytes(b"not an npz")
+    assert_identical(reference, mc.run(BASE, run_dir=tmp_path))
+
+
+def test_folder_with_another_config_is_refused(tmp_path):
+    small = dataclasses.replace(BASE, episodes=20)
+    mc.run(small, run_dir=tmp_path)
+    before = sorted(p.read_bytes() for p in (tmp_path / "chunks").iterdir())
+    other = dataclasses.replace(small, agent=dataclasses.replace(small.agent, eta=0.5))
+    with pytest.raises(mc.RunFolderError, match=r"agent\.eta \(folder: 0\.001, now: 0\.5\)"):
+        mc.run(other, run_dir=tmp_path)
+    assert sorted(p.read_bytes() for p in (tmp_path / "chunks").iterdir()) == before  # untouched
+    # settings that change no number (progress display, output) may differ
+    mc.run(with_mc(small, progress="log"), run_dir=tmp_path)
+
+
+def test_diverged_episodes_are_flagged_and_excluded():
+    """Negative damping makes the plant unstable; its episodes go non-finite."""
+    cfg = dataclasses.replace(
+        BASE,
+        steps=60,
+        plant=dataclasses.replace(BASE.plant, damping=(-3.0, -3.0), dt=0.05),
+        conditions=("coupled",),
+    )
+    r = mc.run(cfg)["coupled"]
+    finite = r.summaries["finite"]
+    assert (~finite).sum() > 0
+    assert np.all(r.per_step["surprise"]["n"] <= finite.sum())
+    from carx_jax import stats
+
+    summary = stats.summarize({"coupled": (r.summaries, r.per_step)})
+    assert summary["conditions"]["coupled"]["diverged"] == int((~finite).sum())
+    json.dumps(summary, allow_nan=False)  # no NaN leaks into the summary
+
+
+def test_progress_bar_and_log_lines(capsys, caplog):
+    import io
+    import logging
+
+    stream = io.StringIO()
+    p = mc.Progress(100, "bar", stream=stream)
+    p.update(40, "x")
+    p.update(60, "x")
+    assert "100/100 episodes" in stream.getvalue() and stream.getvalue().endswith("\n")
+    with caplog.at_level(logging.INFO, logger="carx_jax.montecarlo"):
+        q = mc.Progress(10, "log", every_s=1e9)
+        q.update(5, "y")
+        q.update(5, "y")
+    assert [r.getMessage().split(",")[0] for r in caplog.records] == ["y: 10/10 episodes"]
+
+
+@pytest.mark.slow
+def test_sharded_over_two_host_devices_gives_the_same_numbers(tmp_path):
+    code = (
+        "import dataclasses, jax, numpy as np, carx_jax; from carx_jax import montecarlo as mc\n"
+        "assert jax.local_device_count() == int(%r)\n"
+        "cfg = carx_jax.ExperimentConfig(episodes=45, steps=30)\n"
+        "cfg = dataclasses.replace(cfg, agent=dataclasses.replace(cfg.agent, grid_search='stationary'),"
+        " mc=dataclasses.replace(cfg.mc, chunk_size=16, keep_trajectories=45, progress='off'))\n"
+        "r = mc.run(cfg)\n"
+        "np.savez(%r, **{f'{c}_{k}': v for c, x in r.items() for k, v in x.summaries.items()},"
+        " **{f'{c}_u': x.kept.u for c, x in r.items()})\n"
+    )
+    out = {}
+    for n in (1, 2):
+        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n}", "JAX_PLATFORMS": "cpu"}
+        path = str(tmp_path / f"dev{n}.npz")
+        res = subprocess.run([sys.executable, "-c", code % (str(n), path)], env=env, capture_output=True, text=True)
+        assert res.returncode == 0, res.stderr
+        out[n] = np.load(path)
+    assert sorted(out[1].files) == sorted(out[2].files)
+    for k in out[1].files:
+        np.testing.assert_array_equal(out[1][k], out[2][k], err_msg=k)
