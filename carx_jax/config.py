@@ -162,7 +162,7 @@ class AgentConfig:
     goal_mean: tuple[float, ...] = (1.0, 2.0)
     goal_var: tuple[float, ...] = (1.0, 1.0)
     n_grid: int = 999
-    grid_search: str = "full"
+    grid_search: str = "stationary"
     efe_terms: EFETerms = field(default_factory=EFETerms)
 
     def __post_init__(self):

@@ -37,13 +37,14 @@ def paper_J(u, x0, j, mu, lam, a, b, m_star, v_star, eta, form="paper"):
 @pytest.mark.parametrize("form", ["paper", "legacy"])
 def test_grid_values_equal_pointwise_formula(rng, form):
     d, j = 6, 4
-    grid = efe.control_grid(jnp.asarray(-1.0), jnp.asarray(1.0), 101)
+    limits = (jnp.asarray(-1.0), jnp.asarray(1.0))
+    grid = efe.control_grid(*limits, 101)
     for _ in range(5):
         b, mu, lam = random_belief(rng, d)
         x0 = rng.standard_normal(d)
         x0[j] = 0.0
         p = efe.EFEParams(goal_mean=jnp.asarray(1.3), goal_var=jnp.asarray(0.7), eta=jnp.asarray(0.01))
-        got = efe.efe_grid(b, jnp.asarray(x0), j, grid, p, form=form)
+        got = efe.efe_grid(b, jnp.asarray(x0), j, limits, p, n_grid=101, form=form)
         want = [paper_J(float(u), x0, j, mu, lam, float(b.alpha), float(b.beta), 1.3, 0.7, 0.01, form) for u in grid]
         np.testing.assert_allclose(got, want, rtol=RTOL, atol=1e-12)
 
@@ -59,9 +60,10 @@ def test_chosen_control_is_first_argmin(rng):
         x0 = rng.standard_normal(d)
         x0[j] = 0.0
         u, info = act(b, jnp.asarray(x0))
-        values = np.asarray(efe.efe_grid(b, jnp.asarray(x0), j, grid, p))
+        values = np.asarray(efe.efe_grid(b, jnp.asarray(x0), j, limits, p, n_grid=57))
         k = int(np.flatnonzero(values == values.min())[0])
-        assert int(info.index) == k and float(u) == float(grid[k])
+        assert int(info.index) == k
+        np.testing.assert_allclose(float(u), float(grid[k]), rtol=1e-15, atol=1e-15)
         assert -2.0 <= float(u) <= 1.0
         x = x0.copy()
         x[j] = float(u)
@@ -91,7 +93,7 @@ def test_symmetric_tie_is_exact_and_lowest_index_wins(rng):
     b = b._replace(alpha=jnp.asarray(40.0), beta=jnp.asarray(0.5))
     x0 = np.array([0.8, -0.3, 0.0, 0.0])
     p = efe.EFEParams(goal_mean=jnp.asarray(1.0), goal_var=jnp.asarray(1.0), eta=jnp.asarray(1e-3))
-    values = np.asarray(efe.efe_grid(b, jnp.asarray(x0), j, grid, p))
+    values = np.asarray(efe.efe_grid(b, jnp.asarray(x0), j, limits, p, n_grid=999))
     np.testing.assert_array_equal(values, values[::-1])  # exact symmetry, to the bit
     u, info = efe.act(b, jnp.asarray(x0), j, limits, p, n_grid=999)
     minima = np.flatnonzero(values == values.min())
@@ -114,13 +116,14 @@ def test_first_exploratory_move_is_negative_in_rollout():
 
 def test_switchable_terms(rng):
     d, j = 4, 2
-    grid = efe.control_grid(jnp.asarray(-1.0), jnp.asarray(1.0), 21)
+    limits = (jnp.asarray(-1.0), jnp.asarray(1.0))
+    grid = efe.control_grid(*limits, 21)
     b, mu, lam = random_belief(rng, d)
     x0 = rng.standard_normal(d)
     x0[j] = 0.0
     p = efe.EFEParams(goal_mean=jnp.asarray(0.2), goal_var=jnp.asarray(0.5), eta=jnp.asarray(0.3))
-    parts = {t: np.asarray(efe.efe_grid(b, jnp.asarray(x0), j, grid, p, terms=(t,))) for t in efe.TERMS}
-    total = np.asarray(efe.efe_grid(b, jnp.asarray(x0), j, grid, p))
+    parts = {t: np.asarray(efe.efe_grid(b, jnp.asarray(x0), j, limits, p, n_grid=21, terms=(t,))) for t in efe.TERMS}
+    total = np.asarray(efe.efe_grid(b, jnp.asarray(x0), j, limits, p, n_grid=21))
     np.testing.assert_allclose(sum(parts.values()), total, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(parts["control_prior"], 0.15 * np.asarray(grid) ** 2, rtol=1e-14)
     assert np.all(parts["info_gain"] <= 0)

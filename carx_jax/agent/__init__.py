@@ -27,7 +27,7 @@ class AgentSpec(NamedTuple):
     n_grid: int
     efe_form: str
     terms: tuple[str, ...]
-    grid_search: str = "full"
+    grid_search: str = "stationary"
 
 
 class AgentParams(NamedTuple):

@@ -72,14 +72,80 @@ def efe_grid(
     belief: ng.NormalGamma,
     x0: Array,
     j: int,
-    grid: Array,
+    limits: tuple[Array, Array],
     params: EFEParams,
     *,
+    n_grid: int,
     form: str = "paper",
     terms: tuple[str, ...] = TERMS,
 ) -> Array:
-    """J(u) at every grid point, from the scalar (affine/quadratic in u) form."""
-    return efe_at(moments(belief, x0, j), grid, belief, params, form=form, terms=terms)
+    """J(u) at every point of ``control_grid(*limits, n_grid)``, from the scalar form."""
+    mom = moments(belief, x0, j)
+    j_minus, j_plus = efe_mirrored(mom, np.arange(_upper_count(n_grid)), limits, n_grid, belief, params, form, terms)
+    # for inspection and tests: a symmetric J shows exactly symmetric values
+    j_minus = jnp.where(exactly_symmetric(mom, limits), j_plus, j_minus)
+    return _assemble(j_minus, j_plus, n_grid)
+
+
+def _upper_count(n: int) -> int:
+    """Grid indices with t >= 0: the last ceil(n/2); index i's mirror is n-1-i."""
+    return (n + 1) // 2
+
+
+def efe_mirrored(mom, half_pos, limits, n, belief, params, form, terms) -> tuple[Array, Array]:
+    """J at the mirror grid points u = c - h t and u = c + h t (t >= 0) of the half positions."""
+    u_min, u_max = limits
+    n_upper = _upper_count(n)
+    t = jnp.asarray(grid_unit(n)[n - n_upper :], dtype=jnp.result_type(u_min))[half_pos]
+    c, ht = 0.5 * (u_max + u_min), 0.5 * (u_max - u_min) * t
+    return (
+        efe_at(mom, c - ht, belief, params, form=form, terms=terms),
+        efe_at(mom, c + ht, belief, params, form=form, terms=terms),
+    )
+
+
+def exactly_symmetric(mom: Moments, limits: tuple[Array, Array]) -> Array:
+    """True while J(u) = J(-u) holds exactly: mu_j = 0, w = 0 (every past control 0), c = 0."""
+    return (mom.s == 0) & (mom.w == 0) & (limits[0] + limits[1] == 0)
+
+
+def choose_index(j_minus: Array, j_plus: Array, upper: Array, n: int, symmetric: Array) -> tuple[Array, Array]:
+    """(J, grid index) of the first minimum over mirror pairs (lower index, upper index).
+
+    While J is exactly symmetric, the mirror values are equal in exact arithmetic,
+    but XLA's CPU code need not round two elements of a vector alike (vector body
+    or scalar remainder, fused multiply-add or not, a producer recomputed inside
+    each consumer), so comparing them would let round-off break the tie. Then we
+    use the upper half alone: its minimiser with the largest u has, as its mirror,
+    the lowest index of all minima, the rule's answer (the negative control).
+    """
+    lower = n - 1 - upper
+    best_any, index_any = lowest_index_min(jnp.concatenate([j_minus, j_plus]), jnp.concatenate([lower, upper]))
+    best_sym, neg_upper = lowest_index_min(j_plus, -upper)  # ties: the largest upper index
+    index_sym = n - 1 + neg_upper  # its mirror, n - 1 - upper
+    return jnp.where(symmetric, best_sym, best_any), jnp.where(symmetric, index_sym, index_any)
+
+
+def lowest_index_min(values: Array, indices: Array) -> tuple[Array, Array]:
+    """(min value, lowest index among the minima), in one reduction.
+
+    One pass matters: comparing ``values == values.min()`` lets XLA compute
+    ``values`` twice, and two copies of the same expression need not round alike.
+    """
+
+    def pick(a, b):
+        (va, ia), (vb, ib) = a, b
+        take_a = (va < vb) | ((va == vb) & (ia < ib))
+        return jnp.where(take_a, va, vb), jnp.where(take_a, ia, ib)
+
+    init = (jnp.asarray(jnp.inf, values.dtype), jnp.asarray(np.iinfo(np.int32).max, indices.dtype))
+    return jax.lax.reduce((values, indices), init, pick, (0,))
+
+
+def _assemble(j_minus: Array, j_plus: Array, n: int) -> Array:
+    """The full grid's values, in index order, from the mirrored halves."""
+    lower = j_minus[1:][::-1] if n % 2 else j_minus[::-1]  # an odd grid's midpoint is in both halves
+    return jnp.concatenate([lower, j_plus])
 
 
 def efe_from_moments(m, q, belief, params: EFEParams, *, form, terms, u) -> Array:
@@ -214,19 +280,18 @@ def act(
     mom = moments(belief, x0, j)
     u_min, u_max = limits
     n = n_grid
+    n_upper = _upper_count(n)
     if search == "full":
-        grid = control_grid(u_min, u_max, n)
-        values = efe_at(mom, grid, belief, params, form=form, terms=terms)
-        index = jnp.argmin(values)  # the first minimum: the lowest index wins a tie
-        u, best = grid[index], values[index]
+        half = jnp.arange(n_upper, dtype=jnp.int32)
     elif search == "stationary":
-        coef = stationary_cubic(mom, belief, params, form=form, terms=terms)
-        cand = candidate_indices(coef, u_min, u_max, n)
-        values = efe_at(mom, grid_value(cand, u_min, u_max, n), belief, params, form=form, terms=terms)
-        best = jnp.min(values)
-        index = jnp.min(jnp.where(values == best, cand, n))  # lowest index among the minima
-        u = grid_value(index, u_min, u_max, n)
+        cand = candidate_indices(stationary_cubic(mom, belief, params, form=form, terms=terms), u_min, u_max, n)
+        half = jnp.where(cand >= n - n_upper, cand, n - 1 - cand) - (n - n_upper)  # as mirror pairs
     else:
         raise ValueError(f"agent.grid_search = {search!r}: must be one of full, stationary")
+    j_minus, j_plus = efe_mirrored(mom, half, limits, n, belief, params, form, terms)
+    best, index = choose_index(j_minus, j_plus, half + (n - n_upper), n, exactly_symmetric(mom, limits))
+    # One way from index to control for both searches: XLA may round c + h t differently
+    # inside a 999-point vector than for a single point (a fused multiply-add or not).
+    u = grid_value(index, u_min, u_max, n)
     pred_var = belief.beta / (belief.alpha - 1.0) * (mom.q0 + 2.0 * mom.w * u + mom.p * u * u + 1.0)
     return u, ActInfo(index=index, pred_mean=mom.m0 + mom.s * u, pred_var=pred_var, efe=best)

@@ -11,7 +11,7 @@ eta: 1.0e-3              # control prior precision
 goal_mean: [1.0, 2.0]
 goal_var: [1.0, 1.0]
 n_grid: 999              # control grid points on [u_min, u_max]
-grid_search: full        # full: score every point | stationary: only the cells around J's stationary points (same choice)
+grid_search: stationary  # stationary: score only the ends and the cells around J's stationary points | full: every point (same choice, tested)
 efe_terms:
   goal: true             # (m - m*)^2 / (2 v*)
   variance: true         # beta/(alpha-1) (x'L^-1x + 1) / (2 v*)

@@ -1,0 +1,86 @@
+"""agent.grid_search: `stationary` picks exactly the control `full` picks (ties included)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import carx_jax
+from carx_jax.agent import belief as ng
+from carx_jax.agent import efe
+
+
+def random_states(rng, n, d, j, zero_u_block):
+    """Random beliefs and control-time regressors; optionally the exact-tie state."""
+    A = rng.standard_normal((n, d, d)) * rng.uniform(0.1, 3.0, (n, 1, 1))
+    lam = A @ np.swapaxes(A, 1, 2) + rng.uniform(1e-3, 1.0, (n, 1, 1)) * np.eye(d)
+    mu = rng.standard_normal((n, d)) * rng.uniform(0.01, 2.0, (n, 1))
+    x0 = rng.standard_normal((n, d)) * rng.uniform(0.1, 3.0, (n, 1))
+    x0[:, j] = 0.0
+    if zero_u_block:
+        lam[:, j:, :j] = lam[:, :j, j:] = 0.0
+        mu[:, j:] = 0.0
+        x0[:, j:] = 0.0
+    alpha = rng.uniform(1.5, 60.0, n)
+    beta = 10.0 ** rng.uniform(-4, 1, n)
+    beliefs = jax.vmap(ng.init)(jnp.asarray(mu), jnp.asarray(lam), jnp.asarray(alpha), jnp.asarray(beta))
+    params = efe.EFEParams(
+        goal_mean=jnp.asarray(rng.uniform(-2, 3, n)),
+        goal_var=jnp.asarray(10.0 ** rng.uniform(-2, 1, n)),
+        eta=jnp.asarray(10.0 ** rng.uniform(-5, 0, n)),
+    )
+    return beliefs, jnp.asarray(x0), params
+
+
+@pytest.mark.parametrize("zero_u_block", [False, True], ids=["general", "exact-tie-state"])
+@pytest.mark.parametrize("form", ["paper", "legacy"])
+@pytest.mark.parametrize(
+    "terms,limits,n_grid",
+    [
+        (efe.TERMS, (-1.0, 1.0), 999),
+        (efe.TERMS, (-0.3, 2.0), 1000),
+        (("goal", "variance", "info_gain"), (-1.0, 1.0), 101),
+        (("variance", "info_gain", "control_prior"), (-2.0, 0.5), 57),
+        (("goal",), (-1.0, 1.0), 999),
+    ],
+    ids=["paper", "asymmetric-even", "no-prior", "no-goal", "goal-only"],
+)
+def test_stationary_equals_full_on_random_beliefs(rng, zero_u_block, form, terms, limits, n_grid):
+    n, d, j = 4000, 6, 4
+    beliefs, x0, params = random_states(rng, n, d, j, zero_u_block)
+    lim = (jnp.asarray(limits[0]), jnp.asarray(limits[1]))
+
+    def both(b, x, p):
+        kw = dict(n_grid=n_grid, form=form, terms=terms)
+        return efe.act(b, x, j, lim, p, search="full", **kw), efe.act(b, x, j, lim, p, search="stationary", **kw)
+
+    (u_full, i_full), (u_stat, i_stat) = jax.jit(jax.vmap(both))(beliefs, x0, params)
+    np.testing.assert_array_equal(np.asarray(i_full.index), np.asarray(i_stat.index))
+    np.testing.assert_array_equal(np.asarray(u_full), np.asarray(u_stat))
+    # the same formula at the same point; XLA may contract it differently on 999 vs 17 points
+    np.testing.assert_allclose(np.asarray(i_full.efe), np.asarray(i_stat.efe), rtol=1e-12, atol=1e-12)
+    if zero_u_block and "info_gain" in terms and "variance" in terms:
+        # the symmetric state really produces ties, and the lowest index wins in both
+        assert np.any(np.asarray(u_full) < 0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("efe_form,integrator", [("paper", "verlet"), ("legacy", "legacy")])
+def test_stationary_equals_full_on_episodes(efe_form, integrator):
+    base = carx_jax.ExperimentConfig(episodes=1000, steps=90)
+    for cond in ("coupled", "uncoupled"):
+        cfgs = [
+            dataclasses.replace(
+                base.with_condition(cond),
+                plant=dataclasses.replace(base.plant, integrator=integrator),
+                agent=dataclasses.replace(
+                    base.with_condition(cond).agent, efe_form=efe_form, grid_search=search
+                ),
+            )
+            for search in ("full", "stationary")
+        ]
+        full, stat = (carx_jax.simulate(c) for c in cfgs)
+        for f in full._fields:
+            np.testing.assert_array_equal(np.asarray(getattr(full, f)), np.asarray(getattr(stat, f)), err_msg=f)
