@@ -362,6 +362,14 @@ def config_dir() -> str:
     return str(resources.files("carx_jax.configs"))
 
 
+def register_resolvers() -> None:
+    """OmegaConf resolvers the shipped configs use (``carx_div`` for sweeps at a fixed step time)."""
+    from omegaconf import OmegaConf
+
+    if not OmegaConf.has_resolver("carx_div"):
+        OmegaConf.register_new_resolver("carx_div", lambda a, b: float(a) / float(b))
+
+
 def load_config(overrides: Sequence[str] = ()) -> ExperimentConfig:
     """Compose the experiment config exactly as the CLI does, as frozen dataclasses.
 
@@ -378,6 +386,7 @@ def load_config(overrides: Sequence[str] = ()) -> ExperimentConfig:
     from omegaconf import OmegaConf
     from omegaconf.errors import OmegaConfBaseException
 
+    register_resolvers()
     if GlobalHydra.instance().is_initialized():  # e.g. called from inside a Hydra app
         GlobalHydra.instance().clear()
     try:

@@ -115,9 +115,19 @@ def write_outputs(cfg: ExperimentConfig, outdir: pathlib.Path, results, summary)
 
 def run(cfg: ExperimentConfig, outdir: str | os.PathLike) -> dict[str, Any]:
     """Run ``cfg`` (resumable in ``outdir``) and write its files there; returns the summary."""
-    outdir = pathlib.Path(outdir)
     t0 = time.perf_counter()
     results = montecarlo.run(cfg, run_dir=outdir)
+    return _finish(cfg, pathlib.Path(outdir), results, t0)
+
+
+def run_sweep(cfgs: list[ExperimentConfig], outdirs: list[str | os.PathLike]) -> list[dict[str, Any]]:
+    """``mc.vectorize_sweep``: every job in one vmapped run, each written to its own folder."""
+    t0 = time.perf_counter()
+    all_results = montecarlo.run_jobs(cfgs, outdirs)
+    return [_finish(c, pathlib.Path(d), r, t0) for c, d, r in zip(cfgs, outdirs, all_results)]
+
+
+def _finish(cfg: ExperimentConfig, outdir: pathlib.Path, results, t0: float) -> dict[str, Any]:
     summary = summarize(cfg, results)
     write_outputs(cfg, outdir, results, summary)
     first = next(iter(results.values()))

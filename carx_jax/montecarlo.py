@@ -95,12 +95,14 @@ def sequential_sum(x: Array) -> Array:
 
 
 @functools.lru_cache(maxsize=32)
-def chunk_function(specs: tuple[EpisodeSpec, ...], n_devices: int):
+def chunk_function(specs: tuple[EpisodeSpec, ...], n_devices: int, jobs: int = 0):
     """Jitted ``(params, seed, ids, settle_tol) -> [(Trajectory, summaries)] per spec``.
 
     Every condition of a chunk runs in one compiled function on the same noise, drawn
     inside from ``fold_in(key(seed), id)``: one compilation serves all conditions, and
-    nothing but the episode ids crosses to the device.
+    nothing but the episode ids crosses to the device. With ``jobs > 0`` the params
+    and settle_tol carry a leading axis of that many sweep values (``mc.vectorize_sweep``)
+    and every output gains that axis; the noise is shared by all of them.
     """
     episodes = [make_episode(spec) for spec in specs]
     steps, n_agents, dtype = specs[0].steps, specs[0].agent.memory.n_agents, specs[0].dtype
@@ -119,7 +121,7 @@ def chunk_function(specs: tuple[EpisodeSpec, ...], n_devices: int):
             out.append((traj, summ))
         return out
 
-    return jax.jit(run)
+    return jax.jit(jax.vmap(run, in_axes=(0, None, None, 0)) if jobs else run)
 
 
 # --------------------------------------------------------------------------- per-step accumulation (host)
@@ -270,41 +272,130 @@ def run(cfg: ExperimentConfig, run_dir=None) -> dict[str, ConditionResult]:
     With ``run_dir`` every completed chunk is saved, and a second call on the same
     folder continues from the saved chunks (see the module docstring).
     """
+    return run_jobs([cfg], [run_dir], vectorize=False)[0]
+
+
+def vectorizable(cfgs: list[ExperimentConfig]) -> None:
+    """Raise ValueError unless the configs differ only in traced numbers (one compiled function)."""
+    first = cfgs[0]
+    for i, cfg in enumerate(cfgs[1:], start=1):
+        same = (
+            [make_spec(cfg.with_condition(c)) for c in cfg.conditions]
+            == [make_spec(first.with_condition(c)) for c in first.conditions]
+            and (cfg.seed, cfg.episodes, cfg.conditions, cfg.mc.chunk_size, cfg.mc.keep_trajectories)
+            == (first.seed, first.episodes, first.conditions, first.mc.chunk_size, first.mc.keep_trajectories)
+            and cfg.plant.n_masses == first.plant.n_masses
+        )
+        if not same:
+            diff = [k.split(" ")[0] for k in _diff_keys(fingerprint(first), fingerprint(cfg))]
+            raise ValueError(
+                f"mc.vectorize_sweep: job {i} differs from job 0 in {', '.join(diff)}, which changes the compiled "
+                "function (shapes, branches or the episode layout); only numbers such as noise variance, eta, "
+                "goals, masses, damping, stiffness, dt can share one. Run this sweep with -m instead."
+            )
+
+
+class _Job:
+    """One job's accumulating results."""
+
+    def __init__(self, cfg: ExperimentConfig, run_dir):
+        self.cfg = cfg
+        self.run_dir = pathlib.Path(run_dir) if run_dir is not None else None
+        self.accs = {c: StepAccumulator(cfg.steps, cfg.n_agents) for c in cfg.conditions}
+        self.parts: dict[str, list] = {c: [] for c in cfg.conditions}
+        self.kept: dict[str, list] = {c: [] for c in cfg.conditions}
+
+    def completed_chunks(self, n_chunks: int) -> int:
+        """How many chunks, in order from the first, the folder holds complete."""
+        if self.run_dir is None:
+            return 0
+        done = 0
+        while done < n_chunks and _chunk_path(self.run_dir, done).exists():
+            done += 1
+        return done
+
+    def read(self, index: int) -> dict[str, np.ndarray] | None:
+        return _load_chunk(_chunk_path(self.run_dir, index))
+
+    def apply(self, data: dict[str, np.ndarray]) -> None:
+        """Take a saved chunk as if it had just been run."""
+        for c in self.cfg.conditions:
+            self.parts[c].append({k: data[f"{c}/{k}"] for k in (*EPISODE_FIELDS, "finite")})
+            self.kept[c].append(Trajectory(*(data[f"{c}/kept_{f}"] for f in Trajectory._fields)))
+            self.accs[c].load({k.split("/", 1)[1]: v for k, v in data.items() if k.startswith(f"{c}/acc_")})
+
+    def add(self, index: int, lo: int, hi: int, keep: int, out) -> None:
+        record: dict[str, np.ndarray] = {"episodes": np.asarray([lo, hi])}
+        n_keep = max(0, min(keep, hi) - lo)
+        for c, (traj, summ) in zip(self.cfg.conditions, out):
+            traj = Trajectory(*(np.asarray(f)[: hi - lo] for f in traj))
+            summ = {k: np.asarray(v)[: hi - lo] for k, v in summ.items()}
+            self.accs[c].add(traj, summ["finite"])
+            kept_part = Trajectory(*(f[:n_keep] for f in traj))
+            self.parts[c].append(summ)
+            self.kept[c].append(kept_part)
+            record.update({f"{c}/{k}": v for k, v in summ.items()})
+            record.update({f"{c}/kept_{f}": getattr(kept_part, f) for f in Trajectory._fields})
+            record.update({f"{c}/{k}": v for k, v in self.accs[c].state().items()})
+        if self.run_dir is not None:
+            io.write_npz(_chunk_path(self.run_dir, index), record)
+
+    def results(self, seconds: float, compile_seconds: float) -> dict[str, ConditionResult]:
+        out = {}
+        for c in self.cfg.conditions:
+            summaries = {k: np.concatenate([p[k] for p in self.parts[c]]) for k in (*EPISODE_FIELDS, "finite")}
+            kept = Trajectory(*(np.concatenate([getattr(k, f) for k in self.kept[c]]) for f in Trajectory._fields))
+            out[c] = ConditionResult(summaries, self.accs[c].result(), kept, seconds, compile_seconds)
+            log.info("%s: %d episodes, %d diverged", c, self.cfg.episodes, int((~summaries["finite"]).sum()))
+        return out
+
+
+def run_jobs(cfgs: list[ExperimentConfig], run_dirs=None, *, vectorize: bool = True) -> list[dict]:
+    """Several configs that differ only in traced numbers, as one vmapped axis.
+
+    ``mc.vectorize_sweep``: one compiled function runs every job's chunk at once
+    (params stacked on a leading axis, the noise shared); each job gets the files
+    and numbers it would get run alone, in its own folder of ``run_dirs``.
+    """
+    run_dirs = list(run_dirs) if run_dirs is not None else [None] * len(cfgs)
+    if vectorize:
+        vectorizable(cfgs)
+    cfg = cfgs[0]
     conditions = cfg.conditions
-    cfgs = [cfg.with_condition(c) for c in conditions]
-    specs = tuple(make_spec(c) for c in cfgs)
-    params = [make_params(c) for c in cfgs]
+    specs = tuple(make_spec(cfg.with_condition(c)) for c in conditions)
+    jobs = [_Job(c, d) for c, d in zip(cfgs, run_dirs)]
+    for job in jobs:
+        if job.run_dir is not None:
+            claim_folder(job.run_dir, job.cfg)
+    per_job = [[make_params(j.cfg.with_condition(c)) for c in conditions] for j in jobs]
+    tols = [jnp.asarray(j.cfg.stats.settle_tol, cfg.dtype) for j in jobs]
+    if vectorize:
+        params = jax.tree.map(lambda *xs: jnp.stack(xs), *per_job)
+        tol = jnp.stack(tols)
+    else:
+        (params,), (tol,) = per_job, tols
     n_dev = local_devices(cfg)
     size, batch = cfg.mc.chunk_size, padded_chunk(cfg.mc.chunk_size, n_dev)
     n_chunks = math.ceil(cfg.episodes / size)
     keep = min(cfg.mc.keep_trajectories, cfg.episodes)
-    tol = jnp.asarray(cfg.stats.settle_tol, cfg.dtype)
     seed = jnp.uint32(cfg.seed)
-    accs = {c: StepAccumulator(cfg.steps, cfg.n_agents) for c in conditions}
-    parts: dict[str, list] = {c: [] for c in conditions}
-    kept: dict[str, list] = {c: [] for c in conditions}
     progress = Progress(cfg.episodes, cfg.mc.progress, cfg.mc.log_every_s)
-    label = " + ".join(conditions)
-    if run_dir is not None:
-        run_dir = pathlib.Path(run_dir)
-        claim_folder(run_dir, cfg)
+    label = " + ".join(conditions) + (f" x {len(jobs)} sweep values" if vectorize else "")
 
+    saved = min(j.completed_chunks(n_chunks) for j in jobs)  # resume where every job has its chunks
     first = 0
-    if run_dir is not None:  # resume: the complete chunks, in order, up to the first missing one
-        while first < n_chunks and (path := _chunk_path(run_dir, first)).exists():
-            data = _load_chunk(path)
-            if data is None:
-                break
-            for c in conditions:
-                parts[c].append({k: data[f"{c}/{k}"] for k in (*EPISODE_FIELDS, "finite")})
-                kept[c].append(Trajectory(*(data[f"{c}/kept_{f}"] for f in Trajectory._fields)))
-                accs[c].load({k.split("/", 1)[1]: v for k, v in data.items() if k.startswith(f"{c}/acc_")})
-            progress.update(int(data["episodes"][1] - data["episodes"][0]), f"{label} (loaded)")
-            first += 1
-        if first:
-            log.info("loaded %d of %d chunks from %s", first, n_chunks, run_dir)
+    while first < saved:
+        data = [j.read(first) for j in jobs]
+        if any(d is None for d in data):  # unreadable: run it (and what follows) again
+            break
+        for j, d in zip(jobs, data):
+            j.apply(d)
+        progress.update(min((first + 1) * size, cfg.episodes) - first * size, f"{label} (loaded)")
+        first += 1
+    if first:
+        log.info("loaded %d of %d chunks from the run folder", first, n_chunks)
 
-    fn = chunk_function(specs, n_dev)
+    fn = chunk_function(specs, n_dev, len(jobs) if vectorize else 0)
     compile_seconds = 0.0
     t0 = time.perf_counter()
     for index in range(first, n_chunks):
@@ -313,38 +404,15 @@ def run(cfg: ExperimentConfig, run_dir=None) -> dict[str, ConditionResult]:
         ids[hi - lo :] = hi - 1  # pad with the last episode; the extra rows are dropped
         tc = time.perf_counter()
         out = fn(params, seed, jnp.asarray(ids, jnp.uint32), tol)
-        record: dict[str, np.ndarray] = {"episodes": np.asarray([lo, hi])}
-        n_keep = max(0, min(keep, hi) - lo)
-        for c, (traj, summ) in zip(conditions, out):
-            traj = Trajectory(*(np.asarray(f)[: hi - lo] for f in traj))
-            summ = {k: np.asarray(v)[: hi - lo] for k, v in summ.items()}
-            accs[c].add(traj, summ["finite"])
-            kept_part = Trajectory(*(f[:n_keep] for f in traj))
-            parts[c].append(summ)
-            kept[c].append(kept_part)
-            record.update({f"{c}/{k}": v for k, v in summ.items()})
-            record.update({f"{c}/kept_{f}": getattr(kept_part, f) for f in Trajectory._fields})
-            record.update({f"{c}/{k}": v for k, v in accs[c].state().items()})
+        out = jax.tree.map(np.asarray, out)
+        for k, job in enumerate(jobs):
+            job.add(index, lo, hi, keep, jax.tree.map(lambda a, k=k: a[k], out) if vectorize else out)
         if index == first:
             compile_seconds = time.perf_counter() - tc  # the first call compiles (or loads the cache)
             progress.start_rate()
-        if run_dir is not None:
-            io.write_npz(_chunk_path(run_dir, index), record)
         progress.update(hi - lo, label)
     seconds = time.perf_counter() - t0
-
-    results = {}
-    for c in conditions:
-        summaries = {k: np.concatenate([p[k] for p in parts[c]]) for k in (*EPISODE_FIELDS, "finite")}
-        results[c] = ConditionResult(
-            summaries=summaries,
-            per_step=accs[c].result(),
-            kept=Trajectory(*(np.concatenate([getattr(k, f) for k in kept[c]]) for f in Trajectory._fields)),
-            seconds=seconds,
-            compile_seconds=compile_seconds,
-        )
-        log.info("%s: %d episodes, %d diverged", c, cfg.episodes, int((~summaries["finite"]).sum()))
     log.info(
         "%d chunks run in %.2f s (first call, with compilation: %.2f s)", n_chunks - first, seconds, compile_seconds
     )
-    return results
+    return [j.results(seconds, compile_seconds) for j in jobs]

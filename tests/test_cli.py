@@ -75,3 +75,26 @@ def test_cli_unknown_key_fails(tmp_path):
     out = run_cli(tmp_path, "agent.colour=red")
     assert out.returncode != 0
     assert "agent.colour" in out.stderr and "Traceback" not in out.stderr
+
+
+@pytest.mark.slow
+def test_cli_vectorized_sweep_matches_multirun(tmp_path):
+    common = ["+sweep=noise", "episodes=6", "steps=10", "mc.keep_trajectories=2", "output.figures=false"]
+    env = {**os.environ, "JAX_LOG_COMPILES": "0"}
+    multi = subprocess.run([sys.executable, "-m", "carx_jax.cli", "-m", *common, f"hydra.sweep.dir={tmp_path / 'm'}"],
+                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert multi.returncode == 0, multi.stderr
+    vec = subprocess.run([sys.executable, "-m", "carx_jax.cli", *common, "mc.vectorize_sweep=true",
+                          f"hydra.run.dir={tmp_path / 'v'}"], cwd=tmp_path, env=env, capture_output=True, text=True,
+                         timeout=600)
+    assert vec.returncode == 0, vec.stderr
+    for k, var in enumerate([1e-7, 1e-6, 1e-5, 1e-4, 1e-3, 1e-2]):
+        a = json.loads((tmp_path / "m" / str(k) / "summary.json").read_text())
+        b = json.loads((tmp_path / "v" / str(k) / "summary.json").read_text())
+        assert a["config"]["plant"]["obs_noise_var"] == b["config"]["plant"]["obs_noise_var"] == var
+        a["config"]["mc"].pop("vectorize_sweep"), b["config"]["mc"].pop("vectorize_sweep")
+        assert a == b
+    bad = subprocess.run([sys.executable, "-m", "carx_jax.cli", "+sweep=grid", "mc.vectorize_sweep=true",
+                          "episodes=4", f"hydra.run.dir={tmp_path / 'g'}"], cwd=tmp_path, env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert bad.returncode == 2 and "agent.n_grid" in bad.stderr and "Traceback" not in bad.stderr

@@ -183,3 +183,26 @@ def test_sharded_over_two_host_devices_gives_the_same_numbers(tmp_path):
     assert sorted(out[1].files) == sorted(out[2].files)
     for k in out[1].files:
         np.testing.assert_array_equal(out[1][k], out[2][k], err_msg=k)
+
+
+def test_vectorized_sweep_gives_the_one_run_per_value_numbers():
+    values = [(1e-5, 1.0, 1e-3, "verlet"), (1e-3, 2.0, 1e-2, "verlet"), (1e-7, 0.5, 0.0, "verlet")]
+    cfgs = [
+        dataclasses.replace(
+            BASE,
+            plant=dataclasses.replace(BASE.plant, obs_noise_var=v, mass=(m, 1.0), integrator=i),
+            agent=dataclasses.replace(BASE.agent, eta=e),
+        )
+        for v, m, e, i in values
+    ]
+    vec = mc.run_jobs(cfgs)
+    for k, cfg in enumerate(cfgs):
+        assert_identical(vec[k], mc.run(cfg))
+    # the values really differ between jobs
+    assert not np.array_equal(vec[0]["coupled"].summaries["mean_surprise"], vec[1]["coupled"].summaries["mean_surprise"])
+
+
+def test_vectorized_sweep_refuses_values_that_change_the_compiled_function():
+    cfgs = [BASE, dataclasses.replace(BASE, agent=dataclasses.replace(BASE.agent, n_grid=101))]
+    with pytest.raises(ValueError, match=r"job 1 differs from job 0 in agent\.n_grid"):
+        mc.run_jobs(cfgs)

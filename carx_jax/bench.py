@@ -1,0 +1,229 @@
+"""``carx-jax-bench``: throughput of the batched engine against a plain per-episode loop.
+
+Measures, in one run, on the paper experiment (float64, 999-point grid, 90
+steps, 120 substeps, both conditions on common noise):
+
+* episodes/s of :func:`carx_jax.montecarlo.run` at several episode counts, the
+  first (compiling) call timed apart from a second, warm call;
+* a cold process: ``python -c`` that imports, compiles and runs 10 000 episodes
+  per condition, timed from outside (the target: under 5 s on 2 cores);
+* the plain NumPy loop of ``tests/oracle.py`` on a few episodes, and the ratio;
+* float32 against float64: speed and the largest change in the summary statistics;
+* cost against the number of steps; the peak resident memory.
+
+Writes ``bench.json`` and ``bench.png`` into ``--out`` (default ``results/bench``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.util
+import json
+import os
+import pathlib
+import resource
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+import carx_jax
+from carx_jax import io, montecarlo, stats
+from carx_jax.config import ExperimentConfig
+
+
+def _cfg(episodes: int, steps: int = 90, dtype: str = "float64", chunk: int = 2000) -> ExperimentConfig:
+    base = ExperimentConfig(episodes=episodes, steps=steps, dtype=dtype)
+    return dataclasses.replace(
+        base,
+        mc=dataclasses.replace(base.mc, chunk_size=min(chunk, episodes), progress="off", keep_trajectories=0),
+        output=dataclasses.replace(base.output, figures=False),
+    )
+
+
+def time_engine(episodes: int, steps: int = 90, dtype: str = "float64") -> dict:
+    """First (compiling) and second (warm) call of the engine, both conditions."""
+    cfg = _cfg(episodes, steps, dtype)
+    t0 = time.perf_counter()
+    montecarlo.run(cfg)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    results = montecarlo.run(cfg)
+    warm = time.perf_counter() - t0
+    total = episodes * len(cfg.conditions)
+    return {
+        "episodes_per_condition": episodes,
+        "steps": steps,
+        "dtype": dtype,
+        "first_call_s": first,
+        "compile_s": max(first - warm, 0.0),
+        "warm_s": warm,
+        "episodes_per_s": total / warm,
+        "results": results,
+    }
+
+
+def cold_process(episodes: int = 10000) -> dict:
+    """A fresh Python process: import, compile, run both conditions (timed from outside)."""
+    code = (
+        "import dataclasses, carx_jax; from carx_jax import montecarlo as mc\n"
+        f"cfg = carx_jax.ExperimentConfig(episodes={episodes})\n"
+        "cfg = dataclasses.replace(cfg, mc=dataclasses.replace(cfg.mc, progress='off', keep_trajectories=0),"
+        " output=dataclasses.replace(cfg.output, figures=False))\n"
+        "mc.run(cfg)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if not k.startswith("XLA_")}
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", code], check=True, env=env)
+    return {"episodes_per_condition": episodes, "wall_s": time.perf_counter() - t0}
+
+
+def _oracle():
+    path = pathlib.Path(__file__).resolve().parents[1] / "tests" / "oracle.py"
+    if not path.exists():
+        return None
+    spec = importlib.util.spec_from_file_location("carx_oracle", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def time_numpy_loop(episodes: int = 3) -> dict | None:
+    """The plain per-episode NumPy loop (tests/oracle.py) on a few episodes per condition."""
+    oracle = _oracle()
+    if oracle is None:
+        return None
+    cfg = ExperimentConfig(episodes=episodes)
+    noise = np.asarray(carx_jax.episode_noise(cfg.seed, np.arange(episodes), cfg.steps, cfg.n_agents))
+    t0 = time.perf_counter()
+    for condition in cfg.conditions:
+        c = cfg.with_condition(condition)
+        p, a = c.plant, c.agent
+        kwargs = dict(
+            mass=p.mass, damping=p.damping, stiffness=p.stiffness, dt=p.dt, substeps=p.substeps, u_min=p.u_min,
+            u_max=p.u_max, obs_noise_var=p.obs_noise_var, integrator=p.integrator, coupled=a.coupled,
+            efe_form=a.efe_form, memory_y=a.memory_y, memory_u=a.memory_u, memory_other_y=a.memory_other_y,
+            alpha0=a.alpha0, beta0=a.beta0, lambda0=a.lambda0, eta=a.eta, goal_mean=a.goal_mean,
+            goal_var=a.goal_var, n_grid=a.n_grid, terms=a.efe_terms.names(),
+        )  # fmt: skip
+        for e in range(episodes):
+            oracle.oracle_episode(noise[e], **kwargs)
+    seconds = time.perf_counter() - t0
+    total = episodes * len(cfg.conditions)
+    return {"episodes": total, "seconds": seconds, "episodes_per_s": total / seconds}
+
+
+def _summary_means(results) -> dict[str, float]:
+    body = stats.summarize({c: (r.summaries, r.per_step) for c, r in results.items()})
+    out = {}
+    for c, cond in body["conditions"].items():
+        for a in cond["agents"]:
+            for key in ("mean_surprise", "mean_goal_nll", "final_error", "final_control"):
+                out[f"{c}/agent{a['agent']}/{key}"] = a[key]["mean"]
+    return out
+
+
+def float32_drift(episodes: int) -> dict:
+    t64 = time_engine(episodes, dtype="float64")
+    t32 = time_engine(episodes, dtype="float32")
+    m64, m32 = _summary_means(t64["results"]), _summary_means(t32["results"])
+    diffs = {k: abs(m64[k] - m32[k]) for k in m64}
+    worst = max(diffs, key=diffs.get)
+    u64 = t64["results"]["coupled"].summaries["final_control"]
+    u32 = t32["results"]["coupled"].summaries["final_control"]
+    return {
+        "episodes_per_condition": episodes,
+        "float64_episodes_per_s": t64["episodes_per_s"],
+        "float32_episodes_per_s": t32["episodes_per_s"],
+        "speedup_float32": t32["episodes_per_s"] / t64["episodes_per_s"],
+        "largest_statistic_change": {"statistic": worst, "abs": diffs[worst], "float64": m64[worst]},
+        "share_episodes_final_control_differs": float(np.mean(np.any(u64 != u32, axis=1))),
+    }
+
+
+def _plot(bench: dict, path: pathlib.Path) -> None:
+    from matplotlib.figure import Figure
+
+    from carx_jax.plots import save_figure
+
+    fig = Figure(figsize=(10, 4), layout="constrained")
+    ax1, ax2 = fig.subplots(1, 2)
+    rows = bench["engine"]
+    n = [2 * r["episodes_per_condition"] for r in rows]
+    ax1.loglog(n, [r["warm_s"] for r in rows], "o-", label="engine, warm")
+    ax1.loglog(n, [r["first_call_s"] for r in rows], "s--", label="engine, first call (compiles)")
+    if bench.get("numpy_loop"):
+        per = 1.0 / bench["numpy_loop"]["episodes_per_s"]
+        ax1.loglog(n, [per * k for k in n], ":", label="NumPy loop (extrapolated)")
+    ax1.set_xlabel("episodes (both conditions)")
+    ax1.set_ylabel("seconds")
+    ax1.legend(fontsize="small")
+    ax1.grid(True, alpha=0.3)
+    st = bench["steps"]
+    ax2.plot([r["steps"] for r in st], [r["warm_s"] for r in st], "o-")
+    ax2.set_xlabel(f"steps per episode ({st[0]['episodes_per_condition']} episodes per condition)")
+    ax2.set_ylabel("seconds (warm)")
+    ax2.grid(True, alpha=0.3)
+    fig.suptitle(f"carx-jax benchmark on {bench['device']}")
+    save_figure(fig, path)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="carx-jax-bench", description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="results/bench", help="output folder (default results/bench)")
+    parser.add_argument(
+        "--episodes", default="1,100,1000,10000,100000", help="episode counts per condition, comma separated"
+    )
+    parser.add_argument("--numpy-episodes", type=int, default=3, help="episodes per condition of the NumPy loop")
+    parser.add_argument("--quick", action="store_true", help="small sizes only (a smoke run)")
+    args = parser.parse_args(argv)
+    counts = [1, 100] if args.quick else [int(x) for x in args.episodes.split(",")]
+    import jax
+
+    bench: dict = {"device": str(jax.devices()[0]), "cpu_count": os.cpu_count(), "jax": jax.__version__}
+    print(f"carx-jax-bench on {bench['device']} ({os.cpu_count()} cores)", flush=True)
+    rows = []
+    for n in counts:
+        r = time_engine(n)
+        r.pop("results")
+        rows.append(r)
+        print(
+            f"  {2 * n:>8} episodes: first call {r['first_call_s']:7.2f} s, warm {r['warm_s']:7.3f} s, "
+            f"{r['episodes_per_s']:10,.0f} episodes/s",
+            flush=True,
+        )
+    bench["engine"] = rows
+    if not args.quick:
+        bench["cold_process_10000_per_condition"] = cold_process(10000)
+        print(f"  cold process, 2 x 10000 episodes incl. import and compile: "
+              f"{bench['cold_process_10000_per_condition']['wall_s']:.2f} s", flush=True)
+    loop = time_numpy_loop(args.numpy_episodes)
+    bench["numpy_loop"] = loop
+    if loop:
+        best = max(r["episodes_per_s"] for r in rows)
+        bench["speedup_vs_numpy_loop"] = best / loop["episodes_per_s"]
+        print(f"  NumPy loop: {loop['episodes_per_s']:.2f} episodes/s; engine/loop = "
+              f"{bench['speedup_vs_numpy_loop']:,.0f}x", flush=True)
+    bench["float32"] = float32_drift(min(2000, max(counts)))
+    f32 = bench["float32"]
+    print(f"  float32: {f32['speedup_float32']:.2f}x the float64 speed; largest statistic change "
+          f"{f32['largest_statistic_change']['abs']:.2e} ({f32['largest_statistic_change']['statistic']})", flush=True)
+    steps_rows = []
+    for steps in (30, 90, 270):
+        r = time_engine(1000 if not args.quick else 100, steps=steps)
+        r.pop("results")
+        steps_rows.append(r)
+    bench["steps"] = steps_rows
+    bench["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"  peak resident memory: {bench['peak_rss_mib']:.0f} MiB", flush=True)
+    out = pathlib.Path(args.out)
+    io.write_json(out / "bench.json", json.loads(json.dumps(bench)))
+    _plot(bench, out / "bench.png")
+    print(f"wrote {out / 'bench.json'} and {out / 'bench.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Hydra multirun sweeps (the config group ``sweep``): ``carx-jax -m +sweep=NAME``."""
