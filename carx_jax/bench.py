@@ -65,10 +65,11 @@ def time_engine(episodes: int, steps: int = 90, dtype: str = "float64") -> dict:
     }
 
 
-def cold_process(episodes: int = 10000) -> dict:
+def cold_process(episodes: int = 10000, cache: str = "off") -> dict:
     """A fresh Python process: import, compile, run both conditions (timed from outside)."""
     code = (
         "import dataclasses, carx_jax; from carx_jax import montecarlo as mc\n"
+        f"mc.enable_compile_cache({cache!r})\n"
         f"cfg = carx_jax.ExperimentConfig(episodes={episodes})\n"
         "cfg = dataclasses.replace(cfg, mc=dataclasses.replace(cfg.mc, progress='off', keep_trajectories=0),"
         " output=dataclasses.replace(cfg.output, figures=False))\n"
@@ -77,7 +78,7 @@ def cold_process(episodes: int = 10000) -> dict:
     env = {k: v for k, v in os.environ.items() if not k.startswith("XLA_")}
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-c", code], check=True, env=env)
-    return {"episodes_per_condition": episodes, "wall_s": time.perf_counter() - t0}
+    return {"episodes_per_condition": episodes, "compile_cache": cache, "wall_s": time.perf_counter() - t0}
 
 
 def _oracle():
@@ -196,9 +197,15 @@ def main(argv=None) -> int:
         )
     bench["engine"] = rows
     if not args.quick:
+        import tempfile
+
         bench["cold_process_10000_per_condition"] = cold_process(10000)
-        print(f"  cold process, 2 x 10000 episodes incl. import and compile: "
-              f"{bench['cold_process_10000_per_condition']['wall_s']:.2f} s", flush=True)
+        with tempfile.TemporaryDirectory() as cache:
+            cold_process(10000, cache)  # fills the persistent compilation cache
+            bench["cached_process_10000_per_condition"] = cold_process(10000, cache)
+        print(f"  new process, 2 x 10000 episodes incl. import and compile: "
+              f"{bench['cold_process_10000_per_condition']['wall_s']:.2f} s; with a warm compilation cache: "
+              f"{bench['cached_process_10000_per_condition']['wall_s']:.2f} s", flush=True)
     loop = time_numpy_loop(args.numpy_episodes)
     bench["numpy_loop"] = loop
     if loop:

@@ -33,11 +33,14 @@ def _task(dcfg: DictConfig) -> None:
 
     # JAX logs its backend probing (TPU, CUDA...) at INFO; Hydra shows INFO by default.
     logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
-    from carx_jax.montecarlo import RunFolderError
+    from carx_jax.montecarlo import RunFolderError, enable_compile_cache
 
     hc = HydraConfig.get()
     outdir = hc.runtime.output_dir
     log.info("carx-jax %s: %d episodes x %s, output %s", carx_jax.__version__, cfg.episodes, cfg.conditions, outdir)
+    cache = enable_compile_cache(cfg.mc.compile_cache)
+    if cache:
+        log.info("JAX compilation cache: %s", cache)
     try:
         if cfg.mc.vectorize_sweep:
             jobs = _vectorized_jobs(hc)

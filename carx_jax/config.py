@@ -197,9 +197,12 @@ class MCConfig:
     log_every_s: float = 10.0
     vectorize_sweep: bool = False
     shard: bool = True
+    compile_cache: str = "auto"
 
     def __post_init__(self):
         _int_at_least("mc.chunk_size", self.chunk_size, 1)
+        if not self.compile_cache.strip():
+            raise ConfigError("mc.compile_cache", self.compile_cache, "must be auto, off, or a folder path")
         _int_at_least("mc.keep_trajectories", self.keep_trajectories, 0)
         _choice("mc.progress", self.progress, PROGRESS)
         _positive("mc.log_every_s", self.log_every_s)

@@ -42,7 +42,14 @@ log = logging.getLogger(__name__)
 EPISODE_FIELDS = ("mean_surprise", "mean_goal_nll", "final_position", "final_error", "final_control", "settle_step")
 STEP_FIELDS = {"surprise": "surprise", "goal_nll": "goal_nll", "position": "z", "control": "u"}
 # Config entries that do not change any number of a run (a resumed run may differ in them).
-_NOT_IN_FINGERPRINT = {"output", ("mc", "progress"), ("mc", "log_every_s"), ("mc", "shard")}
+_NOT_IN_FINGERPRINT = {
+    "output",
+    ("mc", "progress"),
+    ("mc", "log_every_s"),
+    ("mc", "shard"),
+    ("mc", "compile_cache"),
+    ("mc", "vectorize_sweep"),
+}
 
 
 class RunFolderError(RuntimeError):
@@ -251,6 +258,28 @@ def _load_chunk(path: pathlib.Path) -> dict[str, np.ndarray] | None:
     except (OSError, ValueError, EOFError, KeyError):
         log.warning("chunk file %s is unreadable; it will be run again", path)
         return None
+
+
+def enable_compile_cache(setting: str) -> str | None:
+    """Point JAX's persistent compilation cache at a folder (``mc.compile_cache``).
+
+    A second run of the same shapes, in any process, then loads the compiled code
+    instead of compiling it again (seconds saved per run). ``off`` leaves JAX alone.
+    """
+    import os
+
+    if setting == "off":
+        return None
+    if setting == "auto":
+        root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        setting = os.path.join(root, "carx-jax", "xla")
+    try:
+        os.makedirs(setting, exist_ok=True)
+    except OSError as err:
+        log.warning("compilation cache %s unusable (%s); compiling without it", setting, err)
+        return None
+    jax.config.update("jax_compilation_cache_dir", setting)
+    return setting
 
 
 # --------------------------------------------------------------------------- the chunk loop

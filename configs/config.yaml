@@ -18,6 +18,7 @@ mc:
   log_every_s: 10.0      # seconds between progress log lines
   vectorize_sweep: false # run a numeric sweep as one vmapped job (see README, "Sweeps")
   shard: true            # split each chunk over all local JAX devices
+  compile_cache: auto    # JAX's persistent compilation cache: auto (~/.cache/carx-jax/xla) | off | a folder
 stats:
   settle_tol: 0.1        # settled: |y - goal mean| stays below this to the end
 output:
@@ -31,3 +32,6 @@ hydra:
   job:
     name: carx-jax
     chdir: false         # outputs go to hydra.runtime.output_dir; the cwd is left alone
+    env_set:
+      # several processes on one GPU: do not let each take 75% of its memory
+      XLA_PYTHON_CLIENT_PREALLOCATE: "false"

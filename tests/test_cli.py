@@ -14,7 +14,8 @@ FIELDS = ("y", "u", "z", "pred_mean", "pred_var", "surprise", "goal_nll")
 def run_cli(tmp_path, *overrides, log_compiles=False):
     env = {**os.environ, "JAX_LOG_COMPILES": "1" if log_compiles else "0", "HYDRA_FULL_ERROR": "0"}
     return subprocess.run(
-        [sys.executable, "-m", "carx_jax.cli", f"hydra.run.dir={tmp_path / 'run'}", *overrides],
+        [sys.executable, "-m", "carx_jax.cli", f"hydra.run.dir={tmp_path / 'run'}", "mc.compile_cache=off",
+         *overrides],
         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600,
     )
 
@@ -98,3 +99,20 @@ def test_cli_vectorized_sweep_matches_multirun(tmp_path):
                           "episodes=4", f"hydra.run.dir={tmp_path / 'g'}"], cwd=tmp_path, env=env,
                          capture_output=True, text=True, timeout=600)
     assert bad.returncode == 2 and "agent.n_grid" in bad.stderr and "Traceback" not in bad.stderr
+
+
+@pytest.mark.slow
+def test_joblib_launcher_gives_the_basic_launcher_numbers(tmp_path):
+    common = ["+sweep=eta", "episodes=4", "steps=8", "mc.keep_trajectories=1", "output.figures=false",
+              "mc.compile_cache=off"]
+    env = {**os.environ, "JAX_LOG_COMPILES": "0"}
+    for name, extra in (("basic", []), ("joblib", ["hydra/launcher=local"])):
+        out = subprocess.run([sys.executable, "-m", "carx_jax.cli", "-m", *common, *extra,
+                              f"hydra.sweep.dir={tmp_path / name}"], cwd=tmp_path, env=env, capture_output=True,
+                             text=True, timeout=600)
+        assert out.returncode == 0, out.stderr
+    assert "joblib" in (tmp_path / "joblib" / "multirun.yaml").read_text().lower()
+    for k in range(6):
+        a = json.loads((tmp_path / "basic" / str(k) / "summary.json").read_text())
+        b = json.loads((tmp_path / "joblib" / str(k) / "summary.json").read_text())
+        assert a == b
