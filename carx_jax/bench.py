@@ -81,6 +81,25 @@ def cold_process(episodes: int = 10000, cache: str = "off") -> dict:
     return {"episodes_per_condition": episodes, "compile_cache": cache, "wall_s": time.perf_counter() - t0}
 
 
+def memory_run(episodes: int) -> dict:
+    """Peak resident memory of a new process running ``episodes`` per condition (no figures)."""
+    code = (
+        "import dataclasses, resource, carx_jax; from carx_jax import montecarlo as mc\n"
+        f"cfg = carx_jax.ExperimentConfig(episodes={episodes})\n"
+        "cfg = dataclasses.replace(cfg, mc=dataclasses.replace(cfg.mc, progress='off'),"
+        " output=dataclasses.replace(cfg.output, figures=False))\n"
+        "mc.run(cfg)\n"
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)\n"
+    )
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
+    return {
+        "episodes_per_condition": episodes,
+        "wall_s": time.perf_counter() - t0,
+        "peak_rss_mib": int(out.stdout.split()[-1]) / 1024,
+    }
+
+
 def _oracle():
     path = pathlib.Path(__file__).resolve().parents[1] / "tests" / "oracle.py"
     if not path.exists():
@@ -179,6 +198,10 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--numpy-episodes", type=int, default=3, help="episodes per condition of the NumPy loop")
     parser.add_argument("--quick", action="store_true", help="small sizes only (a smoke run)")
+    parser.add_argument(
+        "--memory-episodes", type=int, default=0,
+        help="also run this many episodes per condition in a new process and report its peak memory",
+    )
     args = parser.parse_args(argv)
     counts = [1, 100] if args.quick else [int(x) for x in args.episodes.split(",")]
     import jax
@@ -224,6 +247,11 @@ def main(argv=None) -> int:
         steps_rows.append(r)
     bench["steps"] = steps_rows
     bench["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    if args.memory_episodes:
+        bench["memory_run"] = memory_run(args.memory_episodes)
+        m = bench["memory_run"]
+        print(f"  new process, {m['episodes_per_condition']} episodes per condition: {m['wall_s']:.0f} s, "
+              f"peak resident memory {m['peak_rss_mib']:.0f} MiB", flush=True)
     print(f"  peak resident memory: {bench['peak_rss_mib']:.0f} MiB", flush=True)
     out = pathlib.Path(args.out)
     io.write_json(out / "bench.json", json.loads(json.dumps(bench)))

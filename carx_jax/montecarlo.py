@@ -148,8 +148,8 @@ class StepAccumulator:
         for name, attr in STEP_FIELDS.items():  # (finite but huge values may still overflow s2: inf, not NaN)
             x = np.where(keep, np.asarray(getattr(traj, attr), np.float64), 0.0)
             # cumsum is a sequential sum: the same additions in the same order whatever the chunking
-            self.s1[name] = np.cumsum(np.concatenate([self.s1[name][None], x]), axis=0)[-1]
-            self.s2[name] = np.cumsum(np.concatenate([self.s2[name][None], x * x]), axis=0)[-1]
+            self.s1[name] = np.cumsum(np.concatenate([self.s1[name][None], x]), axis=0)[-1].copy()
+            self.s2[name] = np.cumsum(np.concatenate([self.s2[name][None], x * x]), axis=0)[-1].copy()
         self.n = self.n + int(finite.sum())
 
     def state(self) -> dict[str, np.ndarray]:
@@ -358,9 +358,10 @@ class _Job:
         n_keep = max(0, min(keep, hi) - lo)
         for c, (traj, summ) in zip(self.cfg.conditions, out):
             traj = Trajectory(*(np.asarray(f)[: hi - lo] for f in traj))
-            summ = {k: np.asarray(v)[: hi - lo] for k, v in summ.items()}
+            # copies, not views: a view would keep the whole chunk's arrays alive
+            summ = {k: np.array(v[: hi - lo]) for k, v in summ.items()}
             self.accs[c].add(traj, summ["finite"])
-            kept_part = Trajectory(*(f[:n_keep] for f in traj))
+            kept_part = Trajectory(*(np.array(f[:n_keep]) for f in traj))
             self.parts[c].append(summ)
             self.kept[c].append(kept_part)
             record.update({f"{c}/{k}": v for k, v in summ.items()})
@@ -390,6 +391,12 @@ def run_jobs(cfgs: list[ExperimentConfig], run_dirs=None, *, vectorize: bool = T
     if vectorize:
         vectorizable(cfgs)
     cfg = cfgs[0]
+    if cfg.dtype == "float32":
+        log.warning(
+            "dtype=float32: measured on the paper experiment, float32 changes the chosen controls of almost every "
+            "episode within 90 steps and moves summary statistics by up to 0.25 nats (README, Benchmark); "
+            "use float64 for results"
+        )
     conditions = cfg.conditions
     specs = tuple(make_spec(cfg.with_condition(c)) for c in conditions)
     jobs = [_Job(c, d) for c, d in zip(cfgs, run_dirs)]

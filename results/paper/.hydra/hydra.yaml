@@ -112,15 +112,17 @@ hydra:
     hydra:
     - hydra.run.dir=results/paper
     - hydra.mode=RUN
-    task: []
+    task:
+    - mc.progress=log
   job:
     name: carx-jax
     chdir: false
-    override_dirname: ''
+    override_dirname: mc.progress=log
     id: ???
     num: ???
     config_name: config
-    env_set: {}
+    env_set:
+      XLA_PYTHON_CLIENT_PREALLOCATE: 'false'
     env_copy: []
     config:
       override_dirname:

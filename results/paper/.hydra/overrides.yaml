@@ -1,1 +1,1 @@
-[]
+- mc.progress=log

@@ -38,20 +38,32 @@ agent:
   - 1.0
   - 1.0
   n_grid: 999
+  grid_search: stationary
   efe_terms:
     goal: true
     variance: true
     info_gain: true
     control_prior: true
 seed: 0
-episodes: 1000
+episodes: 10000
 steps: 90
 dtype: float64
 conditions:
 - coupled
 - uncoupled
+mc:
+  chunk_size: 2000
+  keep_trajectories: 16
+  progress: auto
+  log_every_s: 10.0
+  vectorize_sweep: false
+  shard: true
+  compile_cache: auto
+stats:
+  settle_tol: 0.1
 output:
   figures: true
   figure_episode: 0
   figure_format: png
   trajectories: true
+  episode_stats: true

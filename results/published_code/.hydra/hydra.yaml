@@ -121,7 +121,8 @@ hydra:
     id: ???
     num: ???
     config_name: config
-    env_set: {}
+    env_set:
+      XLA_PYTHON_CLIENT_PREALLOCATE: 'false'
     env_copy: []
     config:
       override_dirname:

@@ -1,0 +1,4 @@
+- plant.integrator=exact
+- agent.efe_form=paper
+- +sweep=coupling_integrator
+- output.figures=False

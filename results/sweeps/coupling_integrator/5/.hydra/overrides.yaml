@@ -1,0 +1,4 @@
+- plant.integrator=legacy
+- agent.efe_form=legacy
+- +sweep=coupling_integrator
+- output.figures=False

@@ -1,0 +1,3 @@
+- plant.obs_noise_var=1e-07
+- +sweep=noise
+- output.figures=False

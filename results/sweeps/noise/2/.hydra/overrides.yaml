@@ -1,0 +1,3 @@
+- plant.obs_noise_var=1e-05
+- +sweep=noise
+- output.figures=False

@@ -1,0 +1,3 @@
+- plant.obs_noise_var=0.0001
+- +sweep=noise
+- output.figures=False

@@ -1,0 +1,3 @@
+- plant.obs_noise_var=0.001
+- +sweep=noise
+- output.figures=False
