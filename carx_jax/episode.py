@@ -188,6 +188,19 @@ def rollout(cfg, noise) -> Trajectory:
 
 
 def simulate(cfg) -> Trajectory:
-    """All ``cfg.episodes`` episodes with noise drawn from ``cfg.seed`` (see :func:`episode_noise`)."""
-    noise = episode_noise(cfg.seed, np.arange(cfg.episodes), cfg.steps, cfg.n_agents, cfg.dtype)
-    return rollout(cfg, noise)
+    """All ``cfg.episodes`` episodes with noise drawn from ``cfg.seed`` (see :func:`episode_noise`).
+
+    The episodes run in chunks of ``cfg.mc.chunk_size`` through one compiled shape
+    (the last chunk padded); the result is the same, to the bit, for any chunk size.
+    Every trajectory is returned: for large runs use :func:`carx_jax.montecarlo.run`,
+    which keeps per-episode summaries and only a few trajectories.
+    """
+    size = min(cfg.mc.chunk_size, cfg.episodes)
+    parts = []
+    for lo in range(0, cfg.episodes, size):
+        ids = np.minimum(np.arange(lo, lo + size), cfg.episodes - 1)  # the last chunk repeats its last id
+        traj = rollout(cfg, episode_noise(cfg.seed, ids, cfg.steps, cfg.n_agents, cfg.dtype))
+        parts.append(Trajectory(*(f[: min(size, cfg.episodes - lo)] for f in traj)))
+    if len(parts) == 1:
+        return parts[0]
+    return Trajectory(*(jnp.concatenate([getattr(p, f) for p in parts]) for f in Trajectory._fields))

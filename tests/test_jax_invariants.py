@@ -92,3 +92,11 @@ def test_rollout_rejects_wrong_noise_shape():
 
     with pytest.raises(ValueError, match=r"noise has shape \(2, 5, 2\).*\(E, 26, 2\)"):
         carx_jax.rollout(CFG, np.zeros((2, 5, 2)))
+
+
+def test_simulate_is_chunked_and_chunk_size_does_not_change_it():
+    a = carx_jax.simulate(CFG)
+    b = carx_jax.simulate(dataclasses.replace(CFG, mc=dataclasses.replace(CFG.mc, chunk_size=4)))
+    for f in a._fields:
+        assert np.asarray(getattr(a, f)).shape == (CFG.episodes, CFG.steps, 2)
+        np.testing.assert_array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f)))
