@@ -535,7 +535,7 @@ def _draw(lines: _Lines, key: str, ylabel: str, title: str, zero_line: bool) -> 
         if not numeric:
             ax.set_xticks([position[v] for v in values], [str(v) for v in values])
         ax.set_xlabel(key)
-        ax.set_title(f"agent {agent}")
+        ax.set_title(f"agent {int(agent) + 1} (mass {int(agent) + 1})")  # as in the run's figures
         ax.grid(True, alpha=0.3)
     axes[0].set_ylabel(ylabel)
     if n_lines > 1:
