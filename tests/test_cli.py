@@ -102,11 +102,13 @@ def test_cli_vectorized_sweep_matches_multirun(tmp_path):
 
 
 @pytest.mark.slow
-def test_joblib_launcher_gives_the_basic_launcher_numbers(tmp_path):
+def test_launchers_give_the_basic_launcher_numbers(tmp_path):
+    """joblib (hydra/launcher=local) and submitit's local executor run the same jobs to the same bits."""
     common = ["+sweep=eta", "episodes=4", "steps=8", "mc.keep_trajectories=1", "output.figures=false",
               "mc.compile_cache=off"]
     env = {**os.environ, "JAX_LOG_COMPILES": "0"}
-    for name, extra in (("basic", []), ("joblib", ["hydra/launcher=local"])):
+    launchers = (("basic", []), ("joblib", ["hydra/launcher=local"]), ("submitit", ["hydra/launcher=submitit_local"]))
+    for name, extra in launchers:
         out = subprocess.run([sys.executable, "-m", "carx_jax.cli", "-m", *common, *extra,
                               f"hydra.sweep.dir={tmp_path / name}"], cwd=tmp_path, env=env, capture_output=True,
                              text=True, timeout=600)
@@ -114,5 +116,14 @@ def test_joblib_launcher_gives_the_basic_launcher_numbers(tmp_path):
     assert "joblib" in (tmp_path / "joblib" / "multirun.yaml").read_text().lower()
     for k in range(6):
         a = json.loads((tmp_path / "basic" / str(k) / "summary.json").read_text())
-        b = json.loads((tmp_path / "joblib" / str(k) / "summary.json").read_text())
-        assert a == b
+        for name in ("joblib", "submitit"):
+            assert json.loads((tmp_path / name / str(k) / "summary.json").read_text()) == a, (name, k)
+
+
+def test_slurm_launcher_config_composes(tmp_path):
+    """No SLURM here: check that hydra/launcher=slurm composes into submitit's SLURM launcher with our values."""
+    out = subprocess.run([sys.executable, "-m", "carx_jax.cli", "hydra/launcher=slurm", "--cfg", "hydra"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "submitit_launcher.SlurmLauncher" in out.stdout
+    assert "timeout_min: 120" in out.stdout and "gpus_per_node: 1" in out.stdout
