@@ -145,7 +145,8 @@ def batched_episodes(spec: EpisodeSpec) -> Callable[[EpisodeParams, Array], Traj
 
 
 @functools.partial(jax.jit, static_argnames=("steps", "n_agents"))
-def _noise(seed: Array, episode_ids: Array, steps: int, n_agents: int) -> Array:
+def draw_noise(seed: Array, episode_ids: Array, steps: int, n_agents: int) -> Array:
+    """Traced form of :func:`episode_noise` (float64), for use inside compiled functions."""
     root = jax.random.key(seed)
     draw = lambda e: jax.random.normal(jax.random.fold_in(root, e), (steps + 1, n_agents), jnp.float64)  # noqa: E731
     return jax.vmap(draw)(episode_ids)
@@ -158,7 +159,7 @@ def episode_noise(seed: int, episode_ids, steps: int, n_agents: int, dtype="floa
     the same noise as float64 runs, rounded.
     """
     ids = jnp.asarray(np.asarray(episode_ids, dtype=np.uint32))
-    return _noise(jnp.uint32(seed), ids, steps, n_agents).astype(dtype)
+    return draw_noise(jnp.uint32(seed), ids, steps, n_agents).astype(dtype)
 
 
 def rollout(cfg, noise) -> Trajectory:

@@ -34,7 +34,7 @@ import numpy as np
 from carx_jax import io
 from carx_jax.config import ExperimentConfig, to_dict
 from carx_jax.episode import BATCH_MULTIPLE, EpisodeSpec, make_episode, make_params, make_spec
-from carx_jax.episode import _noise as draw_noise
+from carx_jax.episode import draw_noise
 from carx_jax.types import Array, Trajectory
 
 log = logging.getLogger(__name__)
