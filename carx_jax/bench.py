@@ -119,15 +119,7 @@ def time_numpy_loop(episodes: int = 3) -> dict | None:
     noise = np.asarray(carx_jax.episode_noise(cfg.seed, np.arange(episodes), cfg.steps, cfg.n_agents))
     t0 = time.perf_counter()
     for condition in cfg.conditions:
-        c = cfg.with_condition(condition)
-        p, a = c.plant, c.agent
-        kwargs = dict(
-            mass=p.mass, damping=p.damping, stiffness=p.stiffness, dt=p.dt, substeps=p.substeps, u_min=p.u_min,
-            u_max=p.u_max, obs_noise_var=p.obs_noise_var, integrator=p.integrator, coupled=a.coupled,
-            efe_form=a.efe_form, memory_y=a.memory_y, memory_u=a.memory_u, memory_other_y=a.memory_other_y,
-            alpha0=a.alpha0, beta0=a.beta0, lambda0=a.lambda0, eta=a.eta, goal_mean=a.goal_mean,
-            goal_var=a.goal_var, n_grid=a.n_grid, terms=a.efe_terms.names(),
-        )  # fmt: skip
+        kwargs = oracle.kwargs_from_config(cfg.with_condition(condition))
         for e in range(episodes):
             oracle.oracle_episode(noise[e], **kwargs)
     seconds = time.perf_counter() - t0

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import types
 import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -425,5 +424,3 @@ __all__ = [
     "load_config",
     "to_dict",
 ]
-
-del types

@@ -10,8 +10,6 @@ batch: one episode's numbers never depend on how many run beside it.
 
 from __future__ import annotations
 
-import jax.numpy as jnp
-
 from carx_jax.types import Array
 
 

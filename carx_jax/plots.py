@@ -23,10 +23,11 @@ from matplotlib.patches import Patch
 
 from carx_jax.io import atomic_path
 from carx_jax.stats import paired
+from carx_jax.types import Trajectory
 
 __all__ = ["mc_band_figures", "paired_difference_figure", "paper_figures", "save_figure"]
 
-_FIELDS = ("y", "u", "z", "pred_mean", "pred_var", "surprise", "goal_nll")
+_FIELDS = Trajectory._fields
 _FORMATS = ("png", "pdf", "svg")
 _PRED_COLOR = "tab:purple"
 _GOAL_COLOR = "tab:green"

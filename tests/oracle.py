@@ -403,3 +403,19 @@ if __name__ == "__main__":
                   f"mean surprise={r['surprise'].mean(axis=0)} "
                   f"u_1={r['u'][0]} first nonzero: {first} "
                   f"({dt_run:.3f} s)")
+
+
+def kwargs_from_config(cfg):
+    """oracle_episode's keyword arguments from an object shaped like carx_jax's ExperimentConfig.
+
+    Only attributes are read (cfg.plant.*, cfg.agent.*), so this module still imports
+    nothing of the engine.
+    """
+    p, a = cfg.plant, cfg.agent
+    return dict(
+        mass=p.mass, damping=p.damping, stiffness=p.stiffness, dt=p.dt, substeps=p.substeps,
+        u_min=p.u_min, u_max=p.u_max, obs_noise_var=p.obs_noise_var, integrator=p.integrator,
+        coupled=a.coupled, efe_form=a.efe_form, memory_y=a.memory_y, memory_u=a.memory_u,
+        memory_other_y=a.memory_other_y, alpha0=a.alpha0, beta0=a.beta0, lambda0=a.lambda0, eta=a.eta,
+        goal_mean=a.goal_mean, goal_var=a.goal_var, n_grid=a.n_grid, terms=a.efe_terms.names(),
+    )

@@ -99,6 +99,7 @@ def test_symmetric_tie_is_exact_and_lowest_index_wins(rng):
     minima = np.flatnonzero(values == values.min())
     assert len(minima) == 2 and minima[0] + minima[1] == 998  # a genuine two-way tie
     assert int(info.index) == minima[0] and float(u) < 0
+    assert float(u) == float(grid[minima[0]])  # the control grid's own value, to the bit
 
 
 def test_first_exploratory_move_is_negative_in_rollout():

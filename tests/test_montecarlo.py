@@ -145,7 +145,7 @@ def test_diverged_episodes_are_flagged_and_excluded():
     json.dumps(summary, allow_nan=False)  # no NaN leaks into the summary
 
 
-def test_progress_bar_and_log_lines(capsys, caplog):
+def test_progress_bar_and_log_lines(caplog):
     import io
     import logging
 
