@@ -63,6 +63,15 @@ def _int_at_least(name: str, v: int, lo: int) -> None:
         raise ConfigError(name, v, f"must be an integer >= {lo}")
 
 
+def _int_between(name: str, v: int, lo: int, hi: int) -> None:
+    if not lo <= v <= hi:
+        raise ConfigError(name, v, f"must be an integer >= {lo} and <= {hi}")
+
+
+#: Seeds and episode ids are uint32 on the device (``fold_in(key(seed), id)``).
+UINT32_MAX = 2**32 - 1
+
+
 def _choice(name: str, v: str, allowed: Sequence[str]) -> None:
     if v not in allowed:
         raise ConfigError(name, v, f"must be one of {', '.join(allowed)}")
@@ -248,8 +257,9 @@ class ExperimentConfig:
     output: OutputConfig = field(default_factory=OutputConfig)
 
     def __post_init__(self):
-        _int_at_least("seed", self.seed, 0)
-        _int_at_least("episodes", self.episodes, 1)
+        _int_between("seed", self.seed, 0, UINT32_MAX)
+        # episode ids 0 .. episodes-1 must fit in uint32
+        _int_between("episodes", self.episodes, 1, UINT32_MAX + 1)
         _int_at_least("steps", self.steps, 1)
         _choice("dtype", self.dtype, DTYPES)
         if len(self.conditions) == 0:
@@ -335,7 +345,10 @@ def from_dict(cls: type, data: Mapping[str, Any] | None, prefix: str = "") -> An
     dotted = (lambda k: f"{prefix}.{k}") if prefix else (lambda k: k)
     unknown = sorted(set(data) - set(names))
     if unknown:
-        raise ConfigError(dotted(unknown[0]), data[unknown[0]], f"unknown key; allowed keys: {', '.join(names)}")
+        where = f" in {prefix}" if prefix else ""
+        raise ConfigError(
+            dotted(unknown[0]), data[unknown[0]], f"unknown key; allowed keys{where}: {', '.join(names)}"
+        )
     kwargs = {k: _convert(dotted(k), hints[k], v) for k, v in data.items()}
     return cls(**kwargs)
 
@@ -377,26 +390,102 @@ def load_config(overrides: Sequence[str] = ()) -> ExperimentConfig:
 
     Args:
       overrides: Hydra override strings, e.g. ``["agent.coupled=false", "steps=30",
-        "experiment=published_code"]``.
+        "experiment=published_code"]`` (``hydra.*`` overrides are accepted too).
 
     Raises:
       ConfigError: an override or value is invalid (names field, value, what is allowed).
     """
+    from omegaconf import OmegaConf
+
+    composed = compose_config(overrides)
+    return from_omegaconf(OmegaConf.to_container(composed, resolve=True))
+
+
+def compose_config(overrides: Sequence[str] = (), *, with_hydra: bool = False):
+    """The composed (unresolved) OmegaConf config for ``overrides``, as the CLI composes it.
+
+    With ``with_hydra`` the ``hydra`` node is kept (run dir, sweeper params...).
+
+    Raises:
+      ConfigError: Hydra cannot compose the overrides; names the override that fails
+        (an unknown key, a preset that does not exist, bad syntax) and what is allowed.
+    """
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
     from hydra.errors import HydraException
-    from omegaconf import OmegaConf
     from omegaconf.errors import OmegaConfBaseException
 
     register_resolvers()
     if GlobalHydra.instance().is_initialized():  # e.g. called from inside a Hydra app
         GlobalHydra.instance().clear()
-    try:
-        with initialize_config_dir(config_dir=config_dir(), version_base=None):
-            composed = compose(config_name="config", overrides=list(overrides))
-    except (HydraException, OmegaConfBaseException) as err:
-        raise ConfigError("overrides", list(overrides), f"Hydra could not compose them: {_one_line(err)}") from None
-    return from_omegaconf(OmegaConf.to_container(composed, resolve=True))
+    overrides = list(overrides)
+    with initialize_config_dir(config_dir=config_dir(), version_base=None):
+
+        def attempt(ov):
+            return compose(config_name="config", overrides=list(ov), return_hydra_config=with_hydra)
+
+        try:
+            return attempt(overrides)
+        except (HydraException, OmegaConfBaseException) as err:
+            raise _compose_error(overrides, err, attempt) from None
+
+
+def _compose_error(overrides: list[str], err: BaseException, attempt) -> ConfigError:
+    """A ConfigError naming the first override that Hydra cannot compose, and why."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException, MissingConfigException
+    from omegaconf.errors import OmegaConfBaseException
+
+    parser = OverridesParser.create()
+    parsed = []
+    for text in overrides:
+        try:
+            parsed.append(parser.parse_overrides([text])[0])
+        except HydraException as perr:
+            return ConfigError(
+                "override", text, f"is not a valid Hydra override ({_one_line(perr)}); write key=value, a list as [a,b]"
+            )
+    for i, o in enumerate(parsed):  # the first prefix that fails names the culprit
+        try:
+            attempt(overrides[: i + 1])
+        except (HydraException, OmegaConfBaseException) as e:
+            err, culprit = e, o
+            break
+    else:
+        return ConfigError("overrides", overrides, f"Hydra could not compose them: {_one_line(err)}")
+    key = culprit.key_or_group
+    text = culprit.input_line.split("=", 1)[1] if "=" in culprit.input_line else None
+    value = text if culprit.is_sweep_override() else culprit.value()
+    if isinstance(err, MissingConfigException) and err.options:
+        return ConfigError(key, value, f"must be one of {', '.join(err.options)} (the presets of '{key}')")
+    message = _one_line(err)
+    if "No match in the defaults list" in message and text is not None:
+        return ConfigError(key, value, f"'{key}' is not in the defaults list; add it with +{key}={text}")
+    if message.startswith("Could not override") and not _is_group(key):
+        return ConfigError(key, value, _unknown_key_hint(key))
+    if culprit.is_sweep_override():
+        return ConfigError(key, value, "must be one value (a list is [a,b]); to sweep over values, run with -m")
+    return ConfigError(key, value, f"Hydra could not compose it: {message}")
+
+
+def _is_group(key: str) -> bool:
+    import os
+
+    return "/" in key or os.path.isdir(os.path.join(config_dir(), key))
+
+
+def _unknown_key_hint(key: str) -> str:
+    """``unknown key; allowed keys [in SECTION]: ...`` for a dotted key that is not in the config."""
+    cls, section = ExperimentConfig, []
+    for part in key.split(".")[:-1]:
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        tp = typing.get_type_hints(cls).get(part) if part in fields else None
+        if not (tp is not None and dataclasses.is_dataclass(tp)):
+            break
+        cls, section = tp, [*section, part]
+    names = ", ".join(f.name for f in dataclasses.fields(cls))
+    where = f" in {'.'.join(section)}" if section else ""
+    return f"unknown key; allowed keys{where}: {names}"
 
 
 def from_omegaconf(container: Mapping[str, Any]) -> ExperimentConfig:
@@ -418,6 +507,7 @@ __all__ = [
     "OutputConfig",
     "StatsConfig",
     "PlantConfig",
+    "compose_config",
     "config_dir",
     "from_dict",
     "from_omegaconf",

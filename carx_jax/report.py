@@ -6,12 +6,13 @@
 * ``sweep.csv``: one row per (job, condition, agent) with the swept override values,
   every statistic of the job's ``summary.json`` with its 95% CI, and the paired
   comparison of the two conditions; a job without ``summary.json`` (failed or
-  interrupted) still gets one row, with status ``failed``, so it is not missed;
+  interrupted) still gets one row, with status ``failed``, so it is not missed, and
+  the report names it with the message of its ``error.json`` when it left one;
 * ``plots/<stat>__<key>.png`` and ``plots/paired_<metric>__<key>.png``: each
   statistic against each swept key that takes at least two values.
 
-A job is any subfolder, one or two levels below DIR, that holds ``summary.json`` or
-``.hydra/overrides.yaml``. Every file is written to a temporary name in its folder
+A job is any subfolder, one or two levels below DIR, that holds ``summary.json``,
+``error.json`` or ``.hydra/overrides.yaml``; one with ``error.json`` counts as failed. Every file is written to a temporary name in its folder
 and renamed into place. Figures are drawn on :class:`matplotlib.figure.Figure`
 objects that pyplot never sees, so no global backend state is touched.
 """
@@ -42,6 +43,8 @@ __all__ = ["aggregate", "write_report", "main"]
 log = logging.getLogger(__name__)
 
 PROG = "carx-jax-report"
+#: What carx-jax writes in a multirun job's folder when the job fails (see carx_jax.cli).
+ERROR_FILE = "error.json"
 CSV_NAME = "sweep.csv"
 PLOTS_DIR = "plots"
 
@@ -110,7 +113,7 @@ class _Job:
 
 
 def _is_job(d: pathlib.Path) -> bool:
-    return (d / "summary.json").is_file() or (d / ".hydra" / "overrides.yaml").is_file()
+    return any((d / f).is_file() for f in ("summary.json", ERROR_FILE, ".hydra/overrides.yaml"))
 
 
 def _subdirs(d: pathlib.Path) -> list[pathlib.Path]:
@@ -177,6 +180,19 @@ def _read_json(path: pathlib.Path) -> Any:
         return json.load(fh)
 
 
+def _error_reason(path: pathlib.Path) -> str:
+    """``failed: <message>`` from a job's error.json (the message names field, value and what is allowed)."""
+    try:
+        data = _read_json(path)
+    except (OSError, ValueError) as err:
+        return f"failed ({ERROR_FILE} unreadable: {type(err).__name__}: {err})"
+    message = data.get("error") if isinstance(data, dict) else None
+    if not isinstance(message, str) or not message.strip():
+        return f"failed ({ERROR_FILE} has no message)"
+    kind = data.get("type")
+    return f"failed: {message}" + (f" ({kind})" if isinstance(kind, str) and kind != "ConfigError" else "")
+
+
 def _load_job(root: pathlib.Path, d: pathlib.Path) -> _Job:
     name = "." if d == root else d.relative_to(root).as_posix()
     problems: list[str] = []
@@ -195,7 +211,12 @@ def _load_job(root: pathlib.Path, d: pathlib.Path) -> _Job:
 
     summary, reason = None, None
     s_path = d / "summary.json"
-    if not s_path.is_file():
+    e_path = d / ERROR_FILE
+    if e_path.is_file():
+        # The job's last attempt failed (carx-jax writes error.json instead of results);
+        # a summary.json beside it would be an earlier attempt's, not this config's.
+        reason = _error_reason(e_path)
+    elif not s_path.is_file():
         reason = "no summary.json (failed or unfinished)"
     else:
         try:
@@ -675,7 +696,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     for line in result["warnings"]:
         print(f"{PROG}: warning: {line}", file=sys.stderr)
     if result["jobs"] == 0:
-        error(f"no jobs in {root} (no subfolder with summary.json or .hydra/overrides.yaml)")
+        error(f"no jobs in {root} (no subfolder with summary.json, error.json or .hydra/overrides.yaml)")
         return 1
     for line in result["failures"]:
         say(line)

@@ -56,8 +56,8 @@ BAD = [
     (["agent.coupled=3"], "agent.coupled", "true or false"),
     (["+agent.colour=1"], "agent.colour", "unknown key"),
     (["dtype=float16"], "dtype", "float64, float32"),
-    (["experiment=nope"], "overrides", "nope"),
-    (["nokey=1"], "overrides", "nokey"),
+    (["experiment=nope"], "experiment", "published_code"),
+    (["nokey=1"], "nokey", "unknown key"),
 ]
 
 
