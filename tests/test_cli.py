@@ -69,7 +69,7 @@ def test_cli_bad_value_one_clear_line_no_traceback_no_compile(tmp_path, override
     assert len(lines) == 1 and lines[0].startswith(f"carx-jax: error: {field} = "), out.stderr
     assert "Traceback" not in out.stderr + out.stdout
     assert "Compiling" not in out.stderr + out.stdout
-    assert not (tmp_path / "run" / "summary.json").exists()
+    assert not (tmp_path / "run").exists()  # validated before Hydra makes the folder
 
 
 def test_cli_unknown_key_fails(tmp_path):
@@ -127,3 +127,19 @@ def test_slurm_launcher_config_composes(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "submitit_launcher.SlurmLauncher" in out.stdout
     assert "timeout_min: 120" in out.stdout and "gpus_per_node: 1" in out.stdout
+
+
+@pytest.mark.slow
+def test_bad_sweep_job_fails_alone_with_the_joblib_launcher(tmp_path):
+    """Jobs in other processes (hydra/launcher=local): the failure is still recorded, named, and exits 1."""
+    out = subprocess.run([sys.executable, "-m", "carx_jax.cli", "-m", "hydra/launcher=local", "agent.eta=1.0,-1.0",
+                          "episodes=4", "steps=4", "agent.n_grid=11", "mc.keep_trajectories=1", "output.figures=false",
+                          "mc.compile_cache=off", "mc.progress=off", f"hydra.sweep.dir={tmp_path / 'j'}"],
+                         cwd=tmp_path, env={**os.environ, "JAX_LOG_COMPILES": "0"}, capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 1, out.stderr
+    assert "Traceback" not in out.stderr
+    assert json.loads((tmp_path / "j" / "0" / "summary.json").read_text())["config"]["agent"]["eta"] == 1.0
+    assert json.loads((tmp_path / "j" / "1" / "error.json").read_text())["error"] == "agent.eta = -1.0: must be >= 0"
+    assert not (tmp_path / "j" / "1" / "summary.json").exists()
+    assert out.stderr.rstrip().splitlines()[-1].startswith("  job 1 (agent.eta=-1.0 ")
