@@ -190,6 +190,13 @@ class AgentConfig:
         _each("agent.goal_var", self.goal_var, _positive)
         _int_at_least("agent.n_grid", self.n_grid, 2)
         _choice("agent.grid_search", self.grid_search, GRID_SEARCHES)
+        if not self.efe_terms.names():
+            raise ConfigError(
+                "agent.efe_terms",
+                dataclasses.asdict(self.efe_terms),
+                "must turn on at least one term (with none, every control has the same EFE and the agent always "
+                "takes u_min)",
+            )
 
 
 PROGRESS = ("auto", "bar", "log", "off")

@@ -54,6 +54,9 @@ BAD = [
     (["agent.n_grid=1"], "agent.n_grid", "1", "must be an integer >= 2"),
     (["stats.settle_tol=0"], "stats.settle_tol", "0.0", "must be > 0"),
     (["output.figure_episode=20"], "output.figure_episode", "20", "must be < episodes (10000) and < mc.keep_trajectories (16)"),
+    (["agent.efe_terms.goal=false", "agent.efe_terms.variance=false", "agent.efe_terms.info_gain=false",
+      "agent.efe_terms.control_prior=false"], "agent.efe_terms",
+     "{'goal': False, 'variance': False, 'info_gain': False, 'control_prior': False}", "at least one term"),
     # memory lengths
     (["agent.memory_y=-1"], "agent.memory_y", "-1", "must be an integer >= 0"),
     (["agent.memory_other_y=-2"], "agent.memory_other_y", "-2", "must be an integer >= 0"),
