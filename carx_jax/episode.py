@@ -50,10 +50,19 @@ class EpisodeSpec(NamedTuple):
 
 
 class EpisodeParams(NamedTuple):
-    """Everything traced: plant constants and agent numbers (a sweep may vmap these)."""
+    """Everything traced: plant constants and agent numbers (a sweep may vmap these).
+
+    ``log_norm[k]`` is ln Gamma(alpha_k + 1/2) - ln Gamma(alpha_k) with alpha_k = alpha0 + k/2,
+    the filter's alpha when scoring reading k + 1 (the same in every episode; a host
+    table keeps the surprise free of XLA's lgamma round-off). ``features`` (agents, D) bool, or None for all: the regressor slots an agent
+    uses; the others are set to exactly 0. With False on the other agents' output
+    slots, the coupled layout runs uncoupled agents (see :func:`layout_spec`).
+    """
 
     plant: Any
     agent: agent.AgentParams
+    log_norm: Any = None  # (steps,) Student-t normaliser of the surprise at each step
+    features: Any = None
 
 
 class Carry(NamedTuple):
@@ -76,7 +85,101 @@ def make_spec(cfg) -> EpisodeSpec:
 def make_params(cfg) -> EpisodeParams:
     dtype = jnp.dtype(cfg.dtype)
     plant = get_plant(cfg.plant)
-    return EpisodeParams(plant=plant.make_params(cfg.plant, dtype), agent=agent.make_params(cfg, dtype))
+    log_norm = [belief.student_t_log_norm(cfg.agent.alpha0 + 0.5 * k) for k in range(cfg.steps)]
+    return EpisodeParams(
+        plant=plant.make_params(cfg.plant, dtype),
+        agent=agent.make_params(cfg, dtype),
+        log_norm=jnp.asarray(np.asarray(log_norm), dtype=dtype),
+    )
+
+
+def layout_spec(spec: EpisodeSpec) -> EpisodeSpec:
+    """The spec of the program that runs ``spec``: always the coupled regressor layout.
+
+    An uncoupled agent runs as a coupled one whose other-agent slots are held at
+    exactly 0 (:func:`features`): their coefficients keep the prior (mean 0,
+    precision untouched, since the rank-one updates keep exact zeros) and every
+    other number is the uncoupled model's. So every condition of a run is one
+    program, compiled once, and a condition gives the same bits run alone or beside
+    the others.
+    """
+    mem = spec.agent.memory
+    return spec._replace(agent=spec.agent._replace(memory=mem._replace(coupled=True)))
+
+
+def features(spec: EpisodeSpec) -> np.ndarray:
+    """(agents, D) bool mask over :func:`layout_spec`'s regressor: the slots ``spec`` uses."""
+    own = layout_spec(spec).agent.memory.own_features()
+    return np.ones_like(own) if spec.agent.memory.coupled else own
+
+
+class EpisodeFunctions(NamedTuple):
+    """One episode as three pure functions (see :func:`episode_functions`)."""
+
+    prepare: Callable[[EpisodeParams], Any]  # params -> per-step plant constants
+    start: Callable[[EpisodeParams, Array], Carry]  # (params, noise[0]) -> carry before step 1
+    step: Callable[[EpisodeParams, Any, Carry, Array, Array], tuple[Carry, Trajectory]]  # one agent step
+
+
+def episode_functions(spec: EpisodeSpec) -> EpisodeFunctions:
+    """The episode of ``spec`` split into ``prepare``, ``start`` and ``step``.
+
+    ``step(params, prepared, carry, noise_next, log_norm)`` runs steps 1-5 of the
+    module docstring and the plant, and reads the next output with ``noise_next``;
+    ``log_norm`` is this step's entry of ``params.log_norm``.
+    """
+    plant = get_plant(spec.plant)
+    mspec = spec.agent.memory
+
+    def prepare(params: EpisodeParams):
+        return plant.discretize(params.plant)  # hoisted out of the time loop
+
+    def start(params: EpisodeParams, noise0: Array) -> Carry:
+        pp = params.plant
+        state0 = plant.init(pp)
+        return Carry(
+            state=state0,
+            y=plant.observe(pp, state0, noise0),
+            beliefs=agent.init(spec.agent, params.agent),
+            mem=memory.init(mspec, noise0.dtype),
+        )
+
+    def step(
+        params: EpisodeParams, step_params, carry: Carry, noise_next: Array, log_norm: Array
+    ) -> tuple[Carry, Trajectory]:
+        pp, ap = params.plant, params.agent
+        zeros = jnp.zeros_like(carry.y)
+
+        def regressors(mem: memory.Memory) -> Array:
+            x = memory.regressors(mspec, mem)
+            return x if params.features is None else jnp.where(params.features, x, jnp.zeros_like(x))
+
+        y = carry.y
+        x = regressors(carry.mem)
+        beliefs, surprise = agent.update(carry.beliefs, x, y, log_norm)
+        goal_nll = belief.gaussian_nll(y, ap.goal_mean, ap.goal_var)
+        yhist = memory.push(carry.mem.yhist, y)
+        x0 = regressors(memory.Memory(yhist, memory.push(carry.mem.uhist, zeros)))
+        u, info = agent.act(spec.agent, ap, (pp.u_min, pp.u_max), beliefs, x0)
+        state = plant.step(step_params, carry.state, u)
+        out = Trajectory(
+            y=y,
+            u=u,
+            z=plant.observe(pp, state, zeros),
+            pred_mean=info.pred_mean,
+            pred_var=info.pred_var,
+            surprise=surprise,
+            goal_nll=goal_nll,
+        )
+        nxt = Carry(
+            state=state,
+            y=plant.observe(pp, state, noise_next),
+            beliefs=beliefs,
+            mem=memory.Memory(yhist, memory.push(carry.mem.uhist, u)),
+        )
+        return nxt, out
+
+    return EpisodeFunctions(prepare, start, step)
 
 
 def make_episode(spec: EpisodeSpec) -> Callable[[EpisodeParams, Array], Trajectory]:
@@ -84,52 +187,39 @@ def make_episode(spec: EpisodeSpec) -> Callable[[EpisodeParams, Array], Trajecto
 
     ``noise`` is (steps + 1, agents) standard-normal; the result's fields are (steps, agents).
     """
-    plant = get_plant(spec.plant)
-    mspec = spec.agent.memory
+    fns = episode_functions(spec)
 
     def episode(params: EpisodeParams, noise: Array) -> Trajectory:
-        pp, ap = params.plant, params.agent
-        dtype = noise.dtype
-        step_params = plant.discretize(pp)  # hoisted out of the time loop
-        zeros = jnp.zeros((mspec.n_agents,), dtype)
-        state0 = plant.init(pp)
-        carry0 = Carry(
-            state=state0,
-            y=plant.observe(pp, state0, noise[0]),
-            beliefs=agent.init(spec.agent, ap),
-            mem=memory.init(mspec, dtype),
-        )
-
-        def body(carry: Carry, noise_next: Array) -> tuple[Carry, Trajectory]:
-            y = carry.y
-            x = memory.regressors(mspec, carry.mem)
-            beliefs, surprise = agent.update(carry.beliefs, x, y)
-            goal_nll = belief.gaussian_nll(y, ap.goal_mean, ap.goal_var)
-            yhist = memory.push(carry.mem.yhist, y)
-            x0 = memory.regressors(mspec, memory.Memory(yhist, memory.push(carry.mem.uhist, zeros)))
-            u, info = agent.act(spec.agent, ap, (pp.u_min, pp.u_max), beliefs, x0)
-            state = plant.step(step_params, carry.state, u)
-            out = Trajectory(
-                y=y,
-                u=u,
-                z=plant.observe(pp, state, zeros),
-                pred_mean=info.pred_mean,
-                pred_var=info.pred_var,
-                surprise=surprise,
-                goal_nll=goal_nll,
-            )
-            nxt = Carry(
-                state=state,
-                y=plant.observe(pp, state, noise_next),
-                beliefs=beliefs,
-                mem=memory.Memory(yhist, memory.push(carry.mem.uhist, u)),
-            )
-            return nxt, out
-
-        _, traj = jax.lax.scan(body, carry0, noise[1:])
-        return traj
+        prepared = fns.prepare(params)
+        body = lambda carry, xs: fns.step(params, prepared, carry, *xs)  # noqa: E731
+        return jax.lax.scan(body, fns.start(params, noise[0]), (noise[1:], params.log_norm))[1]
 
     return episode
+
+
+def make_batch(spec: EpisodeSpec, per_episode_features: bool = False) -> Callable[[EpisodeParams, Array], Trajectory]:
+    """``batch(params, noise) -> Trajectory`` of many episodes: one scan over time of a vmapped step.
+
+    The same numbers as ``vmap(make_episode(spec))`` (the same operations per element),
+    traced once per step rather than re-batched through the scan, which halves the
+    time spent tracing. ``noise`` is (episodes, steps + 1, agents) and the result's
+    fields are (episodes, steps, agents). With ``per_episode_features``,
+    ``params.features`` is (episodes, agents, D): each episode its own regressor mask
+    (how the conditions of a run share one batch).
+    """
+    fns = episode_functions(spec)
+    axes = EpisodeParams(plant=None, agent=None, log_norm=None, features=0 if per_episode_features else None)
+    start = jax.vmap(fns.start, in_axes=(axes, 0))
+    step = jax.vmap(fns.step, in_axes=(axes, None, 0, 0, None))
+
+    def batch(params: EpisodeParams, noise: Array) -> Trajectory:
+        prepared = fns.prepare(params)
+        body = lambda carry, xs: step(params, prepared, carry, *xs)  # noqa: E731
+        xs = (jnp.moveaxis(noise[:, 1:], 1, 0), params.log_norm)
+        _, traj = jax.lax.scan(body, start(params, noise[:, 0]), xs)
+        return jax.tree.map(lambda f: jnp.moveaxis(f, 0, 1), traj)  # (episodes, steps, agents)
+
+    return batch
 
 
 # XLA on the CPU compiles very small batches (seen: fewer than 8) into different
@@ -140,8 +230,8 @@ BATCH_MULTIPLE = 8
 
 @functools.lru_cache(maxsize=64)
 def batched_episodes(spec: EpisodeSpec) -> Callable[[EpisodeParams, Array], Trajectory]:
-    """The jitted, vmapped episode function for a spec (compiled once per shape)."""
-    return jax.jit(jax.vmap(make_episode(spec), in_axes=(None, 0)))
+    """The jitted batch function of a layout spec, per-episode features (compiled once per shape)."""
+    return jax.jit(make_batch(spec, per_episode_features=True))
 
 
 @functools.partial(jax.jit, static_argnames=("steps", "n_agents"))
@@ -184,7 +274,9 @@ def rollout(cfg, noise) -> Trajectory:
     padded = -(-max(n, 1) // BATCH_MULTIPLE) * BATCH_MULTIPLE
     if padded != n:  # repeat the last episode's noise; the extra rows are dropped
         noise = jnp.concatenate([noise, jnp.broadcast_to(noise[-1:], (padded - n,) + expected)])
-    traj = batched_episodes(spec)(make_params(cfg), noise)
+    mask = features(spec)
+    params = make_params(cfg)._replace(features=jnp.asarray(np.broadcast_to(mask, (padded,) + mask.shape)))
+    traj = batched_episodes(layout_spec(spec))(params, noise)
     return traj if padded == n else Trajectory(*(f[:n] for f in traj))
 
 

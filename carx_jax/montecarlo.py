@@ -33,7 +33,8 @@ import numpy as np
 
 from carx_jax import io
 from carx_jax.config import ExperimentConfig, to_dict
-from carx_jax.episode import BATCH_MULTIPLE, EpisodeSpec, make_episode, make_params, make_spec
+from carx_jax.episode import BATCH_MULTIPLE, EpisodeParams, EpisodeSpec, make_batch, make_params, make_spec
+from carx_jax.episode import features, layout_spec
 from carx_jax.episode import draw_noise
 from carx_jax.types import Array, Trajectory
 
@@ -101,18 +102,37 @@ def sequential_sum(x: Array) -> Array:
     return jax.lax.scan(lambda acc, row: (acc + row, None), jnp.zeros_like(x[0]), x)[0]
 
 
+def shared_spec(specs: tuple[EpisodeSpec, ...]) -> EpisodeSpec:
+    """The one program (:func:`carx_jax.episode.layout_spec`) that runs every condition."""
+    union = layout_spec(specs[0])
+    if any(layout_spec(s) != union for s in specs):
+        raise ValueError(f"conditions differ in more than agent.coupled: {specs}")
+    return union
+
+
+def condition_params(specs: tuple[EpisodeSpec, ...], params: list[EpisodeParams]) -> EpisodeParams:
+    """The chunk function's params: the first condition's, with a (conditions, agents, D)
+    ``features`` mask (the conditions differ only in it)."""
+    shared_spec(specs)
+    return params[0]._replace(features=jnp.asarray(np.stack([features(s) for s in specs])))
+
+
 @functools.lru_cache(maxsize=32)
 def chunk_function(specs: tuple[EpisodeSpec, ...], n_devices: int, jobs: int = 0):
     """Jitted ``(params, seed, ids, settle_tol) -> [(Trajectory, summaries)] per spec``.
 
     Every condition of a chunk runs in one compiled function on the same noise, drawn
-    inside from ``fold_in(key(seed), id)``: one compilation serves all conditions, and
-    nothing but the episode ids crosses to the device. With ``jobs > 0`` the params
-    and settle_tol carry a leading axis of that many sweep values (``mc.vectorize_sweep``)
-    and every output gains that axis; the noise is shared by all of them.
+    inside from ``fold_in(key(seed), id)``, and nothing but the episode ids crosses to
+    the device. The conditions share one program (:func:`shared_spec`) and run side
+    by side on the episode axis, each with its regressor mask (``params`` comes from
+    :func:`condition_params`): one compilation serves all conditions. With ``jobs > 0``
+    the params and settle_tol carry a leading axis of that many sweep values
+    (``mc.vectorize_sweep``) and every output gains that axis; the noise is shared by all of them.
     """
-    episodes = [make_episode(spec) for spec in specs]
+    batch = make_batch(shared_spec(specs), per_episode_features=True)
     steps, n_agents, dtype = specs[0].steps, specs[0].agent.memory.n_agents, specs[0].dtype
+    summarize = jax.vmap(episode_summary, in_axes=(0, None, None))
+    n_cond = len(specs)
 
     def run(params, seed, ids, settle_tol):
         noise = draw_noise(seed, ids, steps, n_agents).astype(dtype)
@@ -121,12 +141,11 @@ def chunk_function(specs: tuple[EpisodeSpec, ...], n_devices: int, jobs: int = 0
             noise = jax.lax.with_sharding_constraint(
                 noise, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("episodes"))
             )
-        out = []
-        for episode, p in zip(episodes, params):
-            traj = jax.vmap(episode, in_axes=(None, 0))(p, noise)
-            summ = jax.vmap(episode_summary, in_axes=(0, None, None))(traj, p.agent.goal_mean, settle_tol)
-            out.append((traj, summ))
-        return out
+        n = noise.shape[0]
+        both = params._replace(features=jnp.repeat(params.features, n, axis=0))
+        traj = batch(both, jnp.concatenate([noise] * n_cond))
+        summ = summarize(traj, params.agent.goal_mean, settle_tol)
+        return [jax.tree.map(lambda a, c=c: a[c * n : (c + 1) * n], (traj, summ)) for c in range(n_cond)]
 
     return jax.jit(jax.vmap(run, in_axes=(0, None, None, 0)) if jobs else run)
 
@@ -403,7 +422,7 @@ def run_jobs(cfgs: list[ExperimentConfig], run_dirs=None, *, vectorize: bool = T
     for job in jobs:
         if job.run_dir is not None:
             claim_folder(job.run_dir, job.cfg)
-    per_job = [[make_params(j.cfg.with_condition(c)) for c in conditions] for j in jobs]
+    per_job = [condition_params(specs, [make_params(j.cfg.with_condition(c)) for c in conditions]) for j in jobs]
     tols = [jnp.asarray(j.cfg.stats.settle_tol, cfg.dtype) for j in jobs]
     if vectorize:
         params = jax.tree.map(lambda *xs: jnp.stack(xs), *per_job)
@@ -432,20 +451,26 @@ def run_jobs(cfgs: list[ExperimentConfig], run_dirs=None, *, vectorize: bool = T
         log.info("loaded %d of %d chunks from the run folder", first, n_chunks)
 
     fn = chunk_function(specs, n_dev, len(jobs) if vectorize else 0)
+
+    def launch(index: int):
+        """Start chunk ``index`` (JAX dispatches asynchronously: it runs while we store the previous one)."""
+        lo = index * size
+        ids = np.arange(lo, lo + batch)
+        ids[min(size, cfg.episodes - lo) :] = min(lo + size, cfg.episodes) - 1  # pad with the last episode
+        return fn(params, seed, jnp.asarray(ids, jnp.uint32), tol)
+
     compile_seconds = 0.0
     t0 = time.perf_counter()
+    pending = launch(first) if first < n_chunks else None
     for index in range(first, n_chunks):
         lo, hi = index * size, min((index + 1) * size, cfg.episodes)
-        ids = np.arange(lo, lo + batch)
-        ids[hi - lo :] = hi - 1  # pad with the last episode; the extra rows are dropped
-        tc = time.perf_counter()
-        out = fn(params, seed, jnp.asarray(ids, jnp.uint32), tol)
-        out = jax.tree.map(np.asarray, out)
+        out = jax.tree.map(np.asarray, pending)
+        if index == first:
+            compile_seconds = time.perf_counter() - t0  # the first call compiles (or loads the cache)
+            progress.start_rate()
+        pending = launch(index + 1) if index + 1 < n_chunks else None
         for k, job in enumerate(jobs):
             job.add(index, lo, hi, keep, jax.tree.map(lambda a, k=k: a[k], out) if vectorize else out)
-        if index == first:
-            compile_seconds = time.perf_counter() - tc  # the first call compiles (or loads the cache)
-            progress.start_rate()
         progress.update(hi - lo, label)
     seconds = time.perf_counter() - t0
     log.info(

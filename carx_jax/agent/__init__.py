@@ -82,16 +82,17 @@ def init(spec: AgentSpec, params: AgentParams) -> NormalGamma:
     return jax.tree.map(lambda leaf: jnp.broadcast_to(leaf, (n,) + leaf.shape), one)
 
 
-def update(beliefs: NormalGamma, x: Array, y: Array) -> tuple[NormalGamma, Array]:
+def update(beliefs: NormalGamma, x: Array, y: Array, log_norm: Array | None = None) -> tuple[NormalGamma, Array]:
     """Every agent's Normal-Gamma update with its regressor x[i] and reading y[i].
 
     Returns the updated beliefs and the surprise -log p(y_i | x_i) under each agent's
-    predictive *before* the update, (agents,).
+    predictive *before* the update, (agents,). ``log_norm``: the predictive's
+    normaliser, shared by all agents (see :func:`belief.student_t_logpdf`).
     """
 
     def one(b, xi, yi):
         post, pred = belief.observe(b, xi, yi)
-        return post, -belief.student_t_logpdf(yi, pred)
+        return post, -belief.student_t_logpdf(yi, pred, log_norm)
 
     return jax.vmap(one)(beliefs, x, y)
 

@@ -27,6 +27,7 @@ degrees of freedom, location mu' x and squared scale beta/alpha (1 + x' Lambda^-
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax.numpy as jnp
@@ -109,18 +110,26 @@ def chol_rank1_update(chol: Array, x: Array, z: Array | None = None) -> Array:
     With z = L^-1 x, L L' + x x' = L (I + z z') L', and the Cholesky factor M of
     I + z z' is known in closed form: with t_0 = 1 and t_k = t_{k-1} + z_k^2,
 
-        M_kk = sqrt(t_k / t_{k-1}),   M_ik = z_i z_k / sqrt(t_k t_{k-1})  (i > k).
+        M_kk = d_k = sqrt(t_k / t_{k-1}),   M_ik = z_i v_k (i > k),  v_k = z_k / sqrt(t_k t_{k-1}).
 
+    So column k of L M is d_k L_k + v_k S_k with S_k = sum_{i>k} z_i L_i (L_i the
+    columns of L): O(D^2) work, the suffix sums S_k built from the last column back.
     Every quantity is positive (no cancellation), and exact zeros are kept: where
-    z_k = 0, M's column k is the unit vector, so a block-diagonal L stays
-    block-diagonal to the bit.
+    z_k = 0, d_k = 1 and v_k = 0, so column k is unchanged, and a block-diagonal L
+    stays block-diagonal to the bit.
     """
     z = forward(chol, x) if z is None else z
-    t = 1.0 + jnp.cumsum(z * z)
-    t_prev = jnp.concatenate([jnp.ones((1,), t.dtype), t[:-1]])
-    lower = jnp.tril(z[:, None] * (z / jnp.sqrt(t * t_prev))[None, :], k=-1)
-    m = lower + jnp.diag(jnp.sqrt(t / t_prev))
-    return linalg.matmul(chol, m)
+    d = chol.shape[0]
+    t = [jnp.ones_like(z[0])]
+    for k in range(d):
+        t.append(t[-1] + z[k] * z[k])  # sequential: the same additions in every program
+    cols = [None] * d
+    suffix = jnp.zeros_like(chol[:, 0])
+    for k in reversed(range(d)):
+        diag = jnp.sqrt(t[k + 1] / t[k])
+        cols[k] = diag * chol[:, k] + (z[k] / jnp.sqrt(t[k + 1] * t[k])) * suffix
+        suffix = suffix + z[k] * chol[:, k]
+    return jnp.stack(cols, axis=1)
 
 
 def update(belief: NormalGamma, x: Array, y: Array) -> NormalGamma:
@@ -155,16 +164,29 @@ def predictive(belief: NormalGamma, x: Array) -> Predictive:
     )
 
 
-def student_t_logpdf(y: Array, pred: Predictive) -> Array:
-    """log of the location-scale Student-t density at y."""
+def student_t_log_norm(alpha):
+    """ln Gamma(alpha + 1/2) - ln Gamma(alpha): the Student-t density's normaliser for dof 2 alpha.
+
+    Computed in plain Python (``math.lgamma``) for host-side tables; see
+    :func:`student_t_logpdf`.
+    """
+    return math.lgamma(alpha + 0.5) - math.lgamma(alpha)
+
+
+def student_t_logpdf(y: Array, pred: Predictive, log_norm: Array | None = None) -> Array:
+    """log of the location-scale Student-t density at y.
+
+    ``log_norm`` is ln Gamma((nu+1)/2) - ln Gamma(nu/2) when known in advance. The
+    filter's alpha after k readings is alpha0 + k/2 in every episode, so the engine
+    passes a per-step table computed once on the host: XLA's lgamma, fused
+    differently into differently shaped programs, does not round alike to the last
+    bit, and the table keeps results independent of the batch and of the device count.
+    """
     nu = pred.dof
     z2 = (y - pred.loc) ** 2 / (nu * pred.scale2)
-    return (
-        gammaln(0.5 * (nu + 1.0))
-        - gammaln(0.5 * nu)
-        - 0.5 * jnp.log(jnp.pi * nu * pred.scale2)
-        - 0.5 * (nu + 1.0) * jnp.log1p(z2)
-    )
+    if log_norm is None:
+        log_norm = gammaln(0.5 * (nu + 1.0)) - gammaln(0.5 * nu)
+    return log_norm - 0.5 * jnp.log(jnp.pi * nu * pred.scale2) - 0.5 * (nu + 1.0) * jnp.log1p(z2)
 
 
 def gaussian_nll(y: Array, mean: Array, var: Array) -> Array:

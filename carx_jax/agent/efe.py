@@ -126,6 +126,28 @@ def choose_index(j_minus: Array, j_plus: Array, upper: Array, n: int, symmetric:
     return jnp.where(symmetric, best_sym, best_any), jnp.where(symmetric, index_sym, index_any)
 
 
+def choose_candidate(mom, cand, limits, n, belief, params, form, terms, symmetric) -> tuple[Array, Array]:
+    """:func:`choose_index` over the grid points ``cand`` only, one J per candidate.
+
+    Each candidate is scored at its own point with the full search's arithmetic
+    (u = c - h t below the middle, c + h t above it). While J is exactly symmetric,
+    every candidate is scored at its upper mirror instead and the tie rule of
+    :func:`choose_index` applies (the candidate set is then symmetric itself, since
+    the cubic's roots are).
+    """
+    u_min, u_max = limits
+    n_upper = _upper_count(n)
+    base = n - n_upper  # index of the first grid point with t >= 0
+    upper = jnp.where(cand >= base, cand, n - 1 - cand)  # the candidate or its mirror, t >= 0
+    t = jnp.asarray(grid_unit(n), dtype=jnp.result_type(u_min))[upper]
+    c, ht = 0.5 * (u_max + u_min), 0.5 * (u_max - u_min) * t
+    below = (cand < base) & ~symmetric
+    values = efe_at(mom, jnp.where(below, c - ht, c + ht), belief, params, form=form, terms=terms)
+    best_any, index_any = lowest_index_min(values, cand)
+    best_sym, neg_upper = lowest_index_min(values, -upper)  # ties: the largest upper index
+    return jnp.where(symmetric, best_sym, best_any), jnp.where(symmetric, n - 1 + neg_upper, index_any)
+
+
 def lowest_index_min(values: Array, indices: Array) -> tuple[Array, Array]:
     """(min value, lowest index among the minima), in one reduction.
 
@@ -229,8 +251,10 @@ def candidate_indices(coef: Array, lo: Array, hi: Array, n: int) -> Array:
     If J(u_i) is no larger than at both neighbours, the continuous J has a local
     minimum, hence a root of J', strictly between u_{i-1} and u_{i+1}. The roots are
     bracketed on the (at most three) intervals where the cubic is monotone, split
-    at the roots of its derivative, and located by bisection to well under a cell;
-    the +-2 margin absorbs what is left.
+    at the roots of its derivative, and located by ceil(log2 n) bisections: the
+    final bracket is under (n - 1) / n cells wide, so its midpoint is within half a
+    cell of the root and within 1.5 cells of the grid minimiser, which the +-2
+    margin covers with a cell to spare for round-off in the cubic.
     """
     da, db, dc = 3.0 * coef[0], 2.0 * coef[1], coef[2]  # c'(u) = da u^2 + db u + dc
     disc = db * db - 4.0 * da * dc
@@ -240,7 +264,7 @@ def candidate_indices(coef: Array, lo: Array, hi: Array, n: int) -> Array:
     r2 = jnp.where(disc >= 0, dc / qq, lo)
     r1, r2 = (jnp.clip(jnp.nan_to_num(r, nan=lo, posinf=hi, neginf=lo), lo, hi) for r in (r1, r2))
     c_lo, c_hi = jnp.minimum(r1, r2), jnp.maximum(r1, r2)
-    iters = int(np.ceil(np.log2(n))) + 2  # final bracket: under a quarter of a cell
+    iters = int(np.ceil(np.log2(n)))  # final bracket: under a cell (see above)
     cell = (hi - lo) / (n - 1)
     offsets = jnp.arange(-2, 3, dtype=jnp.int32)
     out = [jnp.asarray([0, n - 1], jnp.int32)]
@@ -281,15 +305,16 @@ def act(
     u_min, u_max = limits
     n = n_grid
     n_upper = _upper_count(n)
+    symmetric = exactly_symmetric(mom, limits)
     if search == "full":
         half = jnp.arange(n_upper, dtype=jnp.int32)
+        j_minus, j_plus = efe_mirrored(mom, half, limits, n, belief, params, form, terms)
+        best, index = choose_index(j_minus, j_plus, half + (n - n_upper), n, symmetric)
     elif search == "stationary":
         cand = candidate_indices(stationary_cubic(mom, belief, params, form=form, terms=terms), u_min, u_max, n)
-        half = jnp.where(cand >= n - n_upper, cand, n - 1 - cand) - (n - n_upper)  # as mirror pairs
+        best, index = choose_candidate(mom, cand, limits, n, belief, params, form, terms, symmetric)
     else:
         raise ValueError(f"agent.grid_search = {search!r}: must be one of full, stationary")
-    j_minus, j_plus = efe_mirrored(mom, half, limits, n, belief, params, form, terms)
-    best, index = choose_index(j_minus, j_plus, half + (n - n_upper), n, exactly_symmetric(mom, limits))
     # One way from index to control for both searches: XLA may round c + h t differently
     # inside a 999-point vector than for a single point (a fused multiply-add or not).
     u = grid_value(index, u_min, u_max, n)

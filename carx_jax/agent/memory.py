@@ -51,6 +51,12 @@ class MemorySpec(NamedTuple):
         """Position j of the current control in x."""
         return self.memory_y + self.n_others * self.memory_other_y
 
+    def own_features(self) -> np.ndarray:
+        """(agents, D) True where a slot of x is the agent's own (not another agent's output)."""
+        own = np.ones((self.n_agents, self.dim), dtype=bool)
+        own[:, self.memory_y : self.control_index] = False
+        return own
+
     def gather_index(self) -> np.ndarray:
         """(agents, D) positions into [yhist.ravel(), uhist.ravel()]."""
         h = self.history
