@@ -160,7 +160,7 @@ def episode_functions(spec: EpisodeSpec) -> EpisodeFunctions:
         goal_nll = belief.gaussian_nll(y, ap.goal_mean, ap.goal_var)
         yhist = memory.push(carry.mem.yhist, y)
         x0 = regressors(memory.Memory(yhist, memory.push(carry.mem.uhist, zeros)))
-        u, info = agent.act(spec.agent, ap, (pp.u_min, pp.u_max), beliefs, x0)
+        u, info = agent.act(spec.agent, ap, beliefs, x0)
         state = plant.step(step_params, carry.state, u)
         out = Trajectory(
             y=y,

@@ -8,7 +8,7 @@ Three groups, each over randomly drawn inputs (derandomized: the same examples o
   and every prefix of the data gives the batch (closed-form) posterior computed here in NumPy;
 * EFE (carx_jax/agent/efe.py): for random beliefs and settings, both grid searches (full,
   stationary) and both forms (paper, legacy) pick the same grid point, bitwise the documented
-  grid's u_i = c + h t_i, inside [u_min, u_max] (but see the bugs at the end), the lowest-index
+  grid's u_i = c + h t_i clipped to [u_min, u_max], inside the limits, the lowest-index
   minimiser of the engine's exhaustive grid and a minimiser (up to round-off) of the oracle's
   independent NumPy formula; in the exactly symmetric state the tie goes to the negative side;
 * plant (carx_jax/plants/msd.py), zero input, damping >= 0: the true mechanical energy never
@@ -20,7 +20,7 @@ Three groups, each over randomly drawn inputs (derandomized: the same examples o
 Tolerances are rounding-error bounds: a constant times eps times the scale that the
 conditioning of the computation gives (stated at each use); the constants are 6-10x the worst
 case seen over 15 000 (filter), 8 000 (EFE) and 3 000 (plant) random examples, far more than CI runs.
-Two properties fail on the engine: test_bug_* at the end (strict xfail) hold them.
+Two bugs these properties found are fixed; test_regression_* at the end keep them fixed.
 
 Set CARX_PROPERTY_EXAMPLES=<factor> to run more (or fewer) examples, e.g. 20 for a deep local run.
 """
@@ -204,7 +204,14 @@ def test_filter_posterior_properties(case):
 # ---------------------------------------------------------------------------
 
 EFE_D, EFE_J = 6, 4  # the coupled two-agent regressor: own y (2), other y (2), u (2); u_k in slot 4
-EFE_STATIC = [  # (n_grid, terms): one compiled function each (and per form)
+EFE_LIMITS = [  # (u_min, u_max) are static settings of the agent: a few pairs, one compilation each
+    (-1.0, 1.0),
+    (-0.05, 0.05),
+    (-2.5, 7.5),
+    (-0.9484828356860961, 9.051517164313903),  # c - h rounds below u_min unless clipped (found by hypothesis)
+    (0.2, 0.7),
+]
+EFE_STATIC = [  # (n_grid, terms): one compiled function each (and per form and limits)
     (999, efe.TERMS),
     (10, efe.TERMS),  # even: no midpoint
     (2, efe.TERMS),
@@ -224,12 +231,7 @@ def efe_cases(draw):
         lam[j:, :j] = lam[:j, j:] = 0.0
         mu[j:] = 0.0
         x0[j:] = 0.0
-    if draw(st.booleans()):
-        half = draw(log_uniform(-2, 1))
-        limits = (-half, half)
-    else:
-        u_min = draw(floats(-3, 1))
-        limits = (u_min, u_min + draw(log_uniform(-2, 1)))
+    limits = draw(st.sampled_from(EFE_LIMITS))
     return dict(
         mu=mu, lam=lam, x0=x0, tie_state=tie_state, limits=limits,
         alpha=draw(floats(1.01, 100.0)), beta=draw(log_uniform(-4, 1)),
@@ -240,10 +242,10 @@ def efe_cases(draw):
 
 
 @functools.lru_cache(maxsize=None)
-def efe_choose(n_grid: int, form: str, terms: tuple[str, ...]):
-    """jit(belief, x0, limits, params -> the full and the stationary choice, the engine's J on the grid)."""
+def efe_choose(n_grid: int, form: str, terms: tuple[str, ...], limits: tuple[float, float]):
+    """jit(belief, x0, params -> the full and the stationary choice, the engine's J on the grid)."""
 
-    def run(b, x0, limits, p):
+    def run(b, x0, p):
         kw = dict(n_grid=n_grid, form=form, terms=terms)
         return (
             efe.act(b, x0, EFE_J, limits, p, search="full", **kw),
@@ -255,8 +257,8 @@ def efe_choose(n_grid: int, form: str, terms: tuple[str, ...]):
 
 
 def documented_grid(u_min: float, u_max: float, n: int) -> np.ndarray:
-    """u_i = c + h t_i (efe.control_grid's formula) in NumPy: each operation rounded once."""
-    return 0.5 * (u_max + u_min) + 0.5 * (u_max - u_min) * efe.grid_unit(n)
+    """u_i = c + h t_i clipped to [u_min, u_max] (efe.grid_table's contract) in NumPy."""
+    return np.clip(0.5 * (u_max + u_min) + 0.5 * (u_max - u_min) * efe.grid_unit(n), u_min, u_max)
 
 
 def oracle_tolerance(c, grid, j_oracle, form, terms):
@@ -302,8 +304,7 @@ def efe_check(form, c):
     p = efe.EFEParams(
         goal_mean=jnp.asarray(c["goal_mean"]), goal_var=jnp.asarray(c["goal_var"]), eta=jnp.asarray(c["eta"])
     )
-    limits = (jnp.asarray(c["limits"][0]), jnp.asarray(c["limits"][1]))
-    (u_full, i_full), (u_stat, i_stat), values = efe_choose(n_grid, form, terms)(b, jnp.asarray(c["x0"]), limits, p)
+    (u_full, i_full), (u_stat, i_stat), values = efe_choose(n_grid, form, terms, c["limits"])(b, jnp.asarray(c["x0"]), p)
     u_full, u_stat, values = float(u_full), float(u_stat), np.asarray(values)
     idx = int(i_full.index)
     lo, hi = c["limits"]
@@ -312,11 +313,7 @@ def efe_check(form, c):
     # the two searches agree to the bit, on a point of the grid, to the bit
     assert int(i_stat.index) == idx and u_stat == u_full
     assert u_full == grid[idx]
-    # inside the limits; known bug: the ends c -/+ h can round outside [u_min, u_max], by up to
-    # ~eps max(|u_min|, |u_max|) (test_bug_grid_end_outside_limits), so they are accepted that close
-    assert lo <= u_full <= hi or (
-        idx in (0, n_grid - 1) and abs(u_full - (lo, hi)[idx > 0]) <= EPS * max(abs(lo), abs(hi))
-    )
+    assert lo <= u_full <= hi
     # the lowest-index minimiser of the engine's own exhaustive evaluation (the efe_grid values)
     assert idx == int(np.flatnonzero(values == values.min())[0])
     if c["tie_state"] and lo == -hi:
@@ -589,39 +586,30 @@ def test_energy_check_detects_negative_damping():
 
 
 # ---------------------------------------------------------------------------
-# Bugs found by the properties above (strict xfail: a fix makes these pass, then drop the mark)
+# Bugs found by the properties above, fixed (efe.grid_table): kept as regression tests
 # ---------------------------------------------------------------------------
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG (efe.control_grid / grid_value): the ends c -/+ h, c = (u_max+u_min)/2, h = (u_max-u_min)/2, "
-    "can round outside [u_min, u_max] (by up to ~eps max|u|), and act then returns a control outside the limits",
-)
-def test_bug_grid_end_outside_limits():
-    # found by hypothesis; of limits drawn like efe_cases', about 6% have c - h < u_min, 13% c + h > u_max
-    lo, hi = -0.9484828356860961, 9.051517164313903  # c - h = -0.9484828356860966
+def test_regression_grid_end_inside_limits():
+    # found by hypothesis: c - h with c = (u_max+u_min)/2, h = (u_max-u_min)/2 rounded to
+    # -0.9484828356860966 < u_min, and act returned that control; the grid is now clipped
+    lo, hi = -0.9484828356860961, 9.051517164313903
+    assert 0.5 * (hi + lo) - 0.5 * (hi - lo) < lo  # the unclipped formula does round outside
     d = EFE_D
     b = ng.init(jnp.zeros(d), jnp.eye(d), jnp.asarray(2.0), jnp.asarray(1.0))
     p = efe.EFEParams(goal_mean=jnp.asarray(0.0), goal_var=jnp.asarray(1.0), eta=jnp.asarray(0.0))
     # J grows with |u| here, so the lower end (the smaller |u|) is chosen
-    act = jax.jit(lambda b, x, limits, p: efe.act(b, x, EFE_J, limits, p, n_grid=2))
-    u, info = act(b, jnp.zeros(d), (jnp.asarray(lo), jnp.asarray(hi)), p)
+    act = jax.jit(lambda b, x, p: efe.act(b, x, EFE_J, (lo, hi), p, n_grid=2))
+    u, info = act(b, jnp.zeros(d), p)
     assert int(info.index) == 0
-    assert lo <= float(u) <= hi, f"u = {float(u)!r} < u_min = {lo!r}"
+    assert float(u) == lo
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG (efe.grid_value): not bitwise control_grid(...)[index] inside jit: XLA contracts c + h t "
-    "to a fused multiply-add in the vectorised grid but not in the scalar lookup",
-)
-def test_bug_chosen_control_is_not_bitwise_on_the_jitted_grid():
+def test_regression_chosen_control_is_bitwise_on_the_jitted_grid():
+    # XLA contracted c + h t to a fused multiply-add in the vector grid but not in the scalar
+    # lookup (281 of 999 points differed for (-1, 9)); both are now lookups in one host table
     lo, hi, n = -1.0, 9.0, 999  # c = 4, h = 5: h t is inexact, so FMA or not matters
-    f = jax.jit(lambda i, a, b: (efe.grid_value(i, a, b, n), efe.control_grid(a, b, n)))
-    mismatched = []
-    for i in (100, 500, 700):
-        u, grid = f(jnp.asarray(i), jnp.asarray(lo), jnp.asarray(hi))
-        if float(u) != float(grid[i]):
-            mismatched.append(i)
-    assert not mismatched, f"grid_value != control_grid[index] at {mismatched}"
+    f = jax.jit(lambda i: (efe.grid_value(i, lo, hi, n), efe.control_grid(lo, hi, n)))
+    for i in range(n):
+        u, grid = f(jnp.asarray(i))
+        assert float(u) == float(grid[i]) == documented_grid(lo, hi, n)[i], i

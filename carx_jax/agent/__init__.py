@@ -28,6 +28,7 @@ class AgentSpec(NamedTuple):
     efe_form: str
     terms: tuple[str, ...]
     grid_search: str = "stationary"
+    u_limits: tuple[float, float] = (-1.0, 1.0)  # (u_min, u_max): the control grid is a constant table
 
 
 class AgentParams(NamedTuple):
@@ -52,7 +53,12 @@ def make_spec(cfg) -> AgentSpec:
         coupled=a.coupled,
     )
     return AgentSpec(
-        memory=mem, n_grid=a.n_grid, efe_form=a.efe_form, terms=a.efe_terms.names(), grid_search=a.grid_search
+        memory=mem,
+        n_grid=a.n_grid,
+        efe_form=a.efe_form,
+        terms=a.efe_terms.names(),
+        grid_search=a.grid_search,
+        u_limits=(float(cfg.plant.u_min), float(cfg.plant.u_max)),
     )
 
 
@@ -97,10 +103,8 @@ def update(beliefs: NormalGamma, x: Array, y: Array, log_norm: Array | None = No
     return jax.vmap(one)(beliefs, x, y)
 
 
-def act(
-    spec: AgentSpec, params: AgentParams, limits: tuple[Array, Array], beliefs: NormalGamma, x0: Array
-) -> tuple[Array, ActInfo]:
-    """Each agent's MAP control over the grid; x0 has 0 in the current-control slot."""
+def act(spec: AgentSpec, params: AgentParams, beliefs: NormalGamma, x0: Array) -> tuple[Array, ActInfo]:
+    """Each agent's MAP control over the grid of ``spec.u_limits``; x0 has 0 in the current-control slot."""
     efe_params = EFEParams(
         goal_mean=params.goal_mean,
         goal_var=params.goal_var,
@@ -110,7 +114,7 @@ def act(
         b,
         x,
         spec.memory.control_index,
-        limits,
+        spec.u_limits,
         p,
         n_grid=spec.n_grid,
         form=spec.efe_form,

@@ -62,10 +62,30 @@ def grid_unit(n: int) -> np.ndarray:
     return (2.0 * i - (n - 1)) / (n - 1)
 
 
-def control_grid(u_min: Array, u_max: Array, n: int) -> Array:
-    """u_i = c + h t_i with c the midpoint and h the half-width of [u_min, u_max]."""
-    dtype = jnp.result_type(u_min)
-    return 0.5 * (u_max + u_min) + 0.5 * (u_max - u_min) * jnp.asarray(grid_unit(n), dtype=dtype)
+def grid_table(u_min: float, u_max: float, n: int) -> np.ndarray:
+    """The control grid as a float64 NumPy table: u_i = c + h t_i, clipped to [u_min, u_max].
+
+    c is the midpoint and h the half-width of the range. Computed once, on the host,
+    one rounding per operation: it is exactly antisymmetric when c = 0 and holds 0
+    when n is odd, its ends are the limits themselves, and the engine scores and
+    returns these very numbers (a table, rather than c + h t in the compiled code,
+    where XLA may fuse a multiply-add in one place and not in another). The limits
+    must be concrete numbers (they are static settings of the agent).
+    """
+    lo, hi = _concrete(u_min, "u_min"), _concrete(u_max, "u_max")
+    return np.clip(0.5 * (hi + lo) + 0.5 * (hi - lo) * grid_unit(n), lo, hi)
+
+
+def _concrete(value, name: str) -> float:
+    try:
+        return float(value)
+    except (TypeError, jax.errors.ConcretizationTypeError):
+        raise TypeError(f"{name} must be a concrete number (the grid is built at trace time), got {value!r}") from None
+
+
+def control_grid(u_min, u_max, n: int, dtype=jnp.float64) -> Array:
+    """:func:`grid_table` as an array of ``dtype``."""
+    return jnp.asarray(grid_table(u_min, u_max, n), dtype=dtype)
 
 
 def efe_grid(
@@ -79,7 +99,7 @@ def efe_grid(
     form: str = "paper",
     terms: tuple[str, ...] = TERMS,
 ) -> Array:
-    """J(u) at every point of ``control_grid(*limits, n_grid)``, from the scalar form."""
+    """J(u) at every point of ``control_grid(*limits, n_grid)``, from the scalar form (limits concrete)."""
     mom = moments(belief, x0, j)
     j_minus, j_plus = efe_mirrored(mom, np.arange(_upper_count(n_grid)), limits, n_grid, belief, params, form, terms)
     # for inspection and tests: a symmetric J shows exactly symmetric values
@@ -94,19 +114,18 @@ def _upper_count(n: int) -> int:
 
 def efe_mirrored(mom, half_pos, limits, n, belief, params, form, terms) -> tuple[Array, Array]:
     """J at the mirror grid points u = c - h t and u = c + h t (t >= 0) of the half positions."""
-    u_min, u_max = limits
-    n_upper = _upper_count(n)
-    t = jnp.asarray(grid_unit(n)[n - n_upper :], dtype=jnp.result_type(u_min))[half_pos]
-    c, ht = 0.5 * (u_max + u_min), 0.5 * (u_max - u_min) * t
+    table = control_grid(*limits, n, dtype=mom.m0.dtype)
+    upper = (n - _upper_count(n)) + jnp.asarray(half_pos)
     return (
-        efe_at(mom, c - ht, belief, params, form=form, terms=terms),
-        efe_at(mom, c + ht, belief, params, form=form, terms=terms),
+        efe_at(mom, table[n - 1 - upper], belief, params, form=form, terms=terms),
+        efe_at(mom, table[upper], belief, params, form=form, terms=terms),
     )
 
 
 def exactly_symmetric(mom: Moments, limits: tuple[Array, Array]) -> Array:
     """True while J(u) = J(-u) holds exactly: mu_j = 0, w = 0 (every past control 0), c = 0."""
-    return (mom.s == 0) & (mom.w == 0) & (limits[0] + limits[1] == 0)
+    centred = _concrete(limits[0], "u_min") + _concrete(limits[1], "u_max") == 0
+    return (mom.s == 0) & (mom.w == 0) & centred
 
 
 def choose_index(j_minus: Array, j_plus: Array, upper: Array, n: int, symmetric: Array) -> tuple[Array, Array]:
@@ -129,20 +148,15 @@ def choose_index(j_minus: Array, j_plus: Array, upper: Array, n: int, symmetric:
 def choose_candidate(mom, cand, limits, n, belief, params, form, terms, symmetric) -> tuple[Array, Array]:
     """:func:`choose_index` over the grid points ``cand`` only, one J per candidate.
 
-    Each candidate is scored at its own point with the full search's arithmetic
-    (u = c - h t below the middle, c + h t above it). While J is exactly symmetric,
+    Each candidate is scored at its own grid point. While J is exactly symmetric,
     every candidate is scored at its upper mirror instead and the tie rule of
     :func:`choose_index` applies (the candidate set is then symmetric itself, since
     the cubic's roots are).
     """
-    u_min, u_max = limits
-    n_upper = _upper_count(n)
-    base = n - n_upper  # index of the first grid point with t >= 0
+    base = n - _upper_count(n)  # index of the first grid point with t >= 0
     upper = jnp.where(cand >= base, cand, n - 1 - cand)  # the candidate or its mirror, t >= 0
-    t = jnp.asarray(grid_unit(n), dtype=jnp.result_type(u_min))[upper]
-    c, ht = 0.5 * (u_max + u_min), 0.5 * (u_max - u_min) * t
-    below = (cand < base) & ~symmetric
-    values = efe_at(mom, jnp.where(below, c - ht, c + ht), belief, params, form=form, terms=terms)
+    at = jnp.where(symmetric, upper, cand)
+    values = efe_at(mom, control_grid(*limits, n, dtype=mom.m0.dtype)[at], belief, params, form=form, terms=terms)
     best_any, index_any = lowest_index_min(values, cand)
     best_sym, neg_upper = lowest_index_min(values, -upper)  # ties: the largest upper index
     return jnp.where(symmetric, best_sym, best_any), jnp.where(symmetric, n - 1 + neg_upper, index_any)
@@ -236,12 +250,9 @@ def _horner(coef: Array, u: Array) -> Array:
     return ((coef[0] * u + coef[1]) * u + coef[2]) * u + coef[3]
 
 
-def grid_value(index: Array, u_min: Array, u_max: Array, n: int) -> Array:
-    """The grid point of an index, to the bit the same as ``control_grid(u_min, u_max, n)[index]``."""
-    # A lookup in the same constant table as control_grid (XLA may turn a division by a
-    # constant into a multiplication by its reciprocal, which is not the same to the bit).
-    t = jnp.asarray(grid_unit(n), dtype=jnp.result_type(u_min))[index]
-    return 0.5 * (u_max + u_min) + 0.5 * (u_max - u_min) * t
+def grid_value(index: Array, u_min, u_max, n: int, dtype=jnp.float64) -> Array:
+    """The grid point of an index: ``control_grid(u_min, u_max, n)[index]`` (one table lookup)."""
+    return control_grid(u_min, u_max, n, dtype=dtype)[index]
 
 
 def candidate_indices(coef: Array, lo: Array, hi: Array, n: int) -> Array:
@@ -311,12 +322,11 @@ def act(
         j_minus, j_plus = efe_mirrored(mom, half, limits, n, belief, params, form, terms)
         best, index = choose_index(j_minus, j_plus, half + (n - n_upper), n, symmetric)
     elif search == "stationary":
-        cand = candidate_indices(stationary_cubic(mom, belief, params, form=form, terms=terms), u_min, u_max, n)
+        coef = stationary_cubic(mom, belief, params, form=form, terms=terms)
+        cand = candidate_indices(coef, _concrete(u_min, "u_min"), _concrete(u_max, "u_max"), n)
         best, index = choose_candidate(mom, cand, limits, n, belief, params, form, terms, symmetric)
     else:
         raise ValueError(f"agent.grid_search = {search!r}: must be one of full, stationary")
-    # One way from index to control for both searches: XLA may round c + h t differently
-    # inside a 999-point vector than for a single point (a fused multiply-add or not).
-    u = grid_value(index, u_min, u_max, n)
+    u = grid_value(index, u_min, u_max, n, dtype=mom.m0.dtype)  # the very number that was scored
     pred_var = belief.beta / (belief.alpha - 1.0) * (mom.q0 + 2.0 * mom.w * u + mom.p * u * u + 1.0)
     return u, ActInfo(index=index, pred_mean=mom.m0 + mom.s * u, pred_var=pred_var, efe=best)
