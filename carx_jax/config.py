@@ -206,7 +206,7 @@ PROGRESS = ("auto", "bar", "log", "off")
 class MCConfig:
     """How the episodes are run: chunks, memory, progress, sweeps, devices."""
 
-    chunk_size: int = 2000
+    chunk_size: int = 1000
     keep_trajectories: int = 16
     progress: str = "auto"
     log_every_s: float = 10.0

@@ -18,6 +18,7 @@ Files written to ``outdir``:
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import pathlib
@@ -30,7 +31,7 @@ import jax
 import numpy as np
 
 from carx_jax import io, montecarlo, plots, stats
-from carx_jax.config import ExperimentConfig, to_dict
+from carx_jax.config import ExperimentConfig
 from carx_jax.types import Trajectory
 
 log = logging.getLogger(__name__)
@@ -76,7 +77,7 @@ def _git_commit() -> str | None:
 def summarize(cfg: ExperimentConfig, results: dict[str, montecarlo.ConditionResult]) -> dict[str, Any]:
     """summary.json's content: the config and the statistics of every condition."""
     body = stats.summarize({c: (r.summaries, r.per_step) for c, r in results.items()})
-    return {"config": to_dict(cfg), **body}
+    return {"config": montecarlo.result_config(cfg), **body}
 
 
 def write_outputs(cfg: ExperimentConfig, outdir: pathlib.Path, results, summary) -> None:
@@ -114,17 +115,25 @@ def write_outputs(cfg: ExperimentConfig, outdir: pathlib.Path, results, summary)
 
 
 def run(cfg: ExperimentConfig, outdir: str | os.PathLike) -> dict[str, Any]:
-    """Run ``cfg`` (resumable in ``outdir``) and write its files there; returns the summary."""
+    """Run ``cfg`` (resumable in ``outdir``) and write its files there; returns the summary.
+
+    The folder is locked for the whole call: a second process on it is refused.
+    """
     t0 = time.perf_counter()
-    results = montecarlo.run(cfg, run_dir=outdir)
-    return _finish(cfg, pathlib.Path(outdir), results, t0)
+    with io.folder_lock(outdir), montecarlo.terminate_as_interrupt():
+        results = montecarlo.run(cfg, run_dir=outdir)
+        return _finish(cfg, pathlib.Path(outdir), results, t0)
 
 
 def run_sweep(cfgs: list[ExperimentConfig], outdirs: list[str | os.PathLike]) -> list[dict[str, Any]]:
     """``mc.vectorize_sweep``: every job in one vmapped run, each written to its own folder."""
     t0 = time.perf_counter()
-    all_results = montecarlo.run_jobs(cfgs, outdirs)
-    return [_finish(c, pathlib.Path(d), r, t0) for c, d, r in zip(cfgs, outdirs, all_results)]
+    with contextlib.ExitStack() as stack:
+        for d in outdirs:
+            stack.enter_context(io.folder_lock(d))
+        stack.enter_context(montecarlo.terminate_as_interrupt())
+        all_results = montecarlo.run_jobs(cfgs, outdirs)
+        return [_finish(c, pathlib.Path(d), r, t0) for c, d, r in zip(cfgs, outdirs, all_results)]
 
 
 def _finish(cfg: ExperimentConfig, outdir: pathlib.Path, results, t0: float) -> dict[str, Any]:
@@ -138,6 +147,7 @@ def _finish(cfg: ExperimentConfig, outdir: pathlib.Path, results, t0: float) -> 
             "total": time.perf_counter() - t0,
         },
         "environment": environment_info(),
+        "execution": montecarlo.execution_config(cfg),
     }
     io.write_json(outdir / "run_info.json", info)
     log.info("wrote %s (%.1f s in all)", outdir, info["seconds"]["total"])

@@ -8,26 +8,54 @@ import contextlib
 import json
 import os
 import pathlib
+import socket
 import tempfile
+import time
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
 
+class RunFolderError(RuntimeError):
+    """The run folder cannot be used (a config mismatch, another process, or a failed write)."""
+
+
+class WriteError(RunFolderError):
+    """A result file could not be written; the file it would have replaced is untouched."""
+
+
+def _make_folder(folder: pathlib.Path) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise WriteError(f"cannot create the folder {folder}: {err.strerror or err}") from None
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str = ""):
-    """Yield a temporary path beside ``path``; on success it replaces ``path``."""
+    """Yield a temporary path beside ``path``; on success it replaces ``path``.
+
+    Any OSError (unwritable folder, full disk) becomes :class:`WriteError` naming
+    the file; the temporary is removed and an existing ``path`` is left as it was.
+    """
     path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix + ".tmp", dir=path.parent)
-    os.close(fd)
-    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; results are ordinary files
+    _make_folder(path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix + ".tmp", dir=path.parent)
+        os.close(fd)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; results are ordinary files
+    except OSError as err:
+        raise WriteError(f"cannot write {path}: {err.strerror or err}") from None
     try:
         yield pathlib.Path(tmp)
         os.replace(tmp, path)
+    except OSError as err:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise WriteError(f"cannot write {path}: {err.strerror or err}; an earlier {path.name} is untouched") from None
     except BaseException:
-        with contextlib.suppress(FileNotFoundError):
+        with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
 
@@ -52,3 +80,72 @@ def write_npz(path: str | os.PathLike, arrays: Mapping[str, Any]) -> pathlib.Pat
         with open(tmp, "wb") as fh:
             np.savez(fh, **{k: np.asarray(v) for k, v in arrays.items()})
     return pathlib.Path(path)
+
+
+class FolderBusyError(RunFolderError):
+    """Another process holds the run folder's lock."""
+
+
+LOCK_NAME = ".carx-jax.lock"
+_held: dict[str, tuple[int, int]] = {}  # folder -> (fd, depth) held by this process
+
+
+@contextlib.contextmanager
+def folder_lock(folder: str | os.PathLike):
+    """Hold ``folder``'s lock file exclusively for the block (re-entrant in one process).
+
+    An advisory ``flock`` on ``<folder>/.carx-jax.lock``: a second process asking for
+    it is refused at once with :class:`FolderBusyError`, naming the holder. The
+    kernel drops the lock when its holder exits in any way (even ``kill -9``), so a
+    crashed run never leaves the folder locked. Where ``flock`` does not exist
+    (Windows) the block runs unlocked.
+    """
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    folder = pathlib.Path(folder)
+    key = str(folder.resolve())
+    if key in _held:
+        fd, depth = _held[key]
+        _held[key] = (fd, depth + 1)
+        try:
+            yield
+        finally:
+            fd, depth = _held[key]
+            _held[key] = (fd, depth - 1)
+        return
+    _make_folder(folder)
+    path = folder / LOCK_NAME
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError as err:
+        raise WriteError(f"cannot create the lock file {path}: {err.strerror or err}") from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "unknown"
+        os.close(fd)
+        raise FolderBusyError(
+            f"{folder} is in use by another carx-jax run ({holder}); wait for it to finish or use another folder"
+        ) from None
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}, since {time.strftime('%Y-%m-%d %H:%M:%S')}\n".encode(), 0)
+    _held[key] = (fd, 1)
+    try:
+        yield
+    finally:
+        fd, depth = _held.pop(key)
+        os.close(fd)  # releases the lock
+
+
+def remove_stale_temporaries(folder: str | os.PathLike) -> int:
+    """Delete the temporary files an interrupted :func:`atomic_path` left in ``folder``
+    (call only while holding its :func:`folder_lock`); returns how many."""
+    count = 0
+    for tmp in pathlib.Path(folder).glob(".*.tmp"):
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+            count += 1
+    return count

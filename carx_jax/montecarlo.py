@@ -18,12 +18,15 @@ the current one, in anything that changes results, is refused.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import logging
 import math
 import pathlib
+import signal
 import sys
+import threading
 import time
 from typing import Any, NamedTuple
 
@@ -53,8 +56,7 @@ _NOT_IN_FINGERPRINT = {
 }
 
 
-class RunFolderError(RuntimeError):
-    """The run folder cannot be used for this config (mismatch, or unreadable)."""
+RunFolderError = io.RunFolderError  # the run folder cannot be used: mismatch, unreadable, busy, unwritable
 
 
 class ConditionResult(NamedTuple):
@@ -227,14 +229,44 @@ class Progress:
 
 
 def fingerprint(cfg: ExperimentConfig) -> dict[str, Any]:
-    """The part of a config that decides a run's numbers."""
+    """The part of a config that decides a run's numbers and its chunk files."""
+    return _without(cfg, _NOT_IN_FINGERPRINT)
+
+
+# ...and, beyond those, the ones that do not change any result file (summary.json holds the rest).
+_EXECUTION_ONLY = _NOT_IN_FINGERPRINT | {("mc", "chunk_size")}
+
+
+def _without(cfg: ExperimentConfig, keys) -> dict[str, Any]:
     data = to_dict(cfg)
-    for key in _NOT_IN_FINGERPRINT:
+    for key in keys:
         if isinstance(key, tuple):
             data[key[0]].pop(key[1], None)
         else:
             data.pop(key, None)
     return data
+
+
+def result_config(cfg: ExperimentConfig) -> dict[str, Any]:
+    """The config entries that decide a run's results (summary.json's ``config``).
+
+    Chunk size, sharding, progress, caching and output choices are left out: they
+    change how a run executes, never its numbers, so the same experiment gives the
+    same summary.json bytes however it was run (they are in run_info.json).
+    """
+    return _without(cfg, _EXECUTION_ONLY)
+
+
+def execution_config(cfg: ExperimentConfig) -> dict[str, Any]:
+    """The entries :func:`result_config` leaves out."""
+    full = to_dict(cfg)
+    out: dict[str, Any] = {}
+    for key in sorted(_EXECUTION_ONLY, key=str):
+        if isinstance(key, tuple):
+            out.setdefault(key[0], {})[key[1]] = full[key[0]][key[1]]
+        else:
+            out[key] = full[key]
+    return out
 
 
 def _diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
@@ -405,8 +437,38 @@ def run_jobs(cfgs: list[ExperimentConfig], run_dirs=None, *, vectorize: bool = T
     ``mc.vectorize_sweep``: one compiled function runs every job's chunk at once
     (params stacked on a leading axis, the noise shared); each job gets the files
     and numbers it would get run alone, in its own folder of ``run_dirs``.
+
+    Each run folder is locked for the call (a second process is refused, see
+    :func:`carx_jax.io.folder_lock`), and SIGTERM is turned into KeyboardInterrupt
+    while it runs, so a terminated run stops between chunk files like an interrupted one.
     """
     run_dirs = list(run_dirs) if run_dirs is not None else [None] * len(cfgs)
+    with contextlib.ExitStack() as stack:
+        for d in run_dirs:
+            if d is not None:
+                stack.enter_context(io.folder_lock(d))
+        stack.enter_context(terminate_as_interrupt())
+        return _run_jobs(cfgs, run_dirs, vectorize)
+
+
+@contextlib.contextmanager
+def terminate_as_interrupt():
+    """Raise KeyboardInterrupt on SIGTERM inside the block (main thread only; else a no-op)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _run_jobs(cfgs: list[ExperimentConfig], run_dirs: list, vectorize: bool) -> list[dict]:
     if vectorize:
         vectorizable(cfgs)
     cfg = cfgs[0]
@@ -422,6 +484,9 @@ def run_jobs(cfgs: list[ExperimentConfig], run_dirs=None, *, vectorize: bool = T
     for job in jobs:
         if job.run_dir is not None:
             claim_folder(job.run_dir, job.cfg)
+            stale = io.remove_stale_temporaries(job.run_dir) + io.remove_stale_temporaries(job.run_dir / "chunks")
+            if stale:
+                log.info("removed %d partial file(s) an interrupted run left in %s", stale, job.run_dir)
     per_job = [condition_params(specs, [make_params(j.cfg.with_condition(c)) for c in conditions]) for j in jobs]
     tols = [jnp.asarray(j.cfg.stats.settle_tol, cfg.dtype) for j in jobs]
     if vectorize:

@@ -12,7 +12,7 @@ steps: 90          # agent steps per episode (T)
 dtype: float64     # float64 | float32
 conditions: [coupled, uncoupled]   # the CLI runs each on the same noise
 mc:
-  chunk_size: 2000       # episodes per compiled batch (the last chunk is padded)
+  chunk_size: 1000       # episodes per compiled batch (the last chunk is padded); on a GPU use 100000 or more
   keep_trajectories: 16  # full trajectories kept for the first N episodes; all get per-episode summaries
   progress: auto         # auto (bar on a terminal, log lines otherwise) | bar | log | off
   log_every_s: 10.0      # seconds between progress log lines
