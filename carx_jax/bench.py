@@ -76,6 +76,7 @@ def cold_process(episodes: int = 10000, cache: str = "off") -> dict:
         "mc.run(cfg)\n"
     )
     env = {k: v for k, v in os.environ.items() if not k.startswith("XLA_")}
+    montecarlo.split_host_devices(env)  # as the carx-jax command does
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-c", code], check=True, env=env)
     return {"episodes_per_condition": episodes, "compile_cache": cache, "wall_s": time.perf_counter() - t0}
@@ -195,6 +196,7 @@ def main(argv=None) -> int:
         help="also run this many episodes per condition in a new process and report its peak memory",
     )
     args = parser.parse_args(argv)
+    montecarlo.split_host_devices()  # as the carx-jax command does (before JAX starts its backend)
     counts = [1, 100] if args.quick else [int(x) for x in args.episodes.split(",")]
     import jax
 

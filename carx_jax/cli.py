@@ -279,6 +279,16 @@ def _preflight(argv: list[str]) -> str | None:
                 from carx_jax.montecarlo import claim_folder
 
                 claim_folder(folder, c)  # only compares when the file exists
+            from carx_jax import io
+
+            busy = io.folder_holder(folder)
+            if busy:
+                return f"{folder} is in use by another carx-jax run ({busy}); wait for it to finish or use another folder"
+        if run_dir is not None:
+            try:  # Hydra would fail on it with its own message; the config is valid, so the folder is wanted
+                run_dir.mkdir(parents=True, exist_ok=True)
+            except OSError as err:
+                return f"hydra.run.dir = {str(run_dir)!r}: cannot create the output folder ({err.strerror or err})"
     except (ConfigError, RunFolderError, ValueError) as err:
         return str(err)
     except Exception:  # noqa: BLE001 - e.g. an interpolation only Hydra's app resolves: the task validates
@@ -302,6 +312,9 @@ _app = _app_function()
 
 def main() -> None:
     """Console-script entry point."""
+    from carx_jax.montecarlo import split_host_devices
+
+    split_host_devices()
     register_resolvers()
     argv = sys.argv[1:]
     problem = _preflight(argv)

@@ -140,6 +140,28 @@ def folder_lock(folder: str | os.PathLike):
         os.close(fd)  # releases the lock
 
 
+def folder_holder(folder: str | os.PathLike) -> str | None:
+    """Who holds ``folder``'s lock (the lock file's text), or None when nobody does."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        return None
+    path = pathlib.Path(folder) / LOCK_NAME
+    if str(pathlib.Path(folder).resolve()) in _held or not path.is_file():
+        return None
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except OSError:
+        return os.pread(fd, 200, 0).decode(errors="replace").strip() or "unknown"
+    finally:
+        os.close(fd)
+    return None
+
+
 def remove_stale_temporaries(folder: str | os.PathLike) -> int:
     """Delete the temporary files an interrupted :func:`atomic_path` left in ``folder``
     (call only while holding its :func:`folder_lock`); returns how many."""

@@ -93,8 +93,8 @@ def test_cli_vectorized_sweep_matches_multirun(tmp_path):
         a = json.loads((tmp_path / "m" / str(k) / "summary.json").read_text())
         b = json.loads((tmp_path / "v" / str(k) / "summary.json").read_text())
         assert a["config"]["plant"]["obs_noise_var"] == b["config"]["plant"]["obs_noise_var"] == var
-        a["config"]["mc"].pop("vectorize_sweep"), b["config"]["mc"].pop("vectorize_sweep")
-        assert a == b
+        # execution settings (mc.vectorize_sweep among them) are in run_info.json, not summary.json
+        assert (tmp_path / "m" / str(k) / "summary.json").read_bytes() == (tmp_path / "v" / str(k) / "summary.json").read_bytes()
     bad = subprocess.run([sys.executable, "-m", "carx_jax.cli", "+sweep=grid", "mc.vectorize_sweep=true",
                           "episodes=4", f"hydra.run.dir={tmp_path / 'g'}"], cwd=tmp_path, env=env,
                          capture_output=True, text=True, timeout=600)
