@@ -156,6 +156,48 @@ def float32_drift(episodes: int) -> dict:
     }
 
 
+def horizon_drift(steps_list=(90, 1000, 10000), episodes: int = 200, kept: int = 32) -> list[dict]:
+    """float32 against float64 on the same noise, at several horizons (both conditions).
+
+    Per horizon: the share of the first ``kept`` episodes whose control sequence
+    differs anywhere, the median first step at which it does, the share of all their
+    (step, agent) controls that differ, the largest change of a summary mean over
+    ``episodes`` episodes (and which), and the diverged (non-finite) episodes of each.
+    """
+    rows = []
+    for steps in steps_list:
+        res = {}
+        for dtype in ("float64", "float32"):
+            cfg = _cfg(episodes, steps=steps, dtype=dtype, chunk=min(episodes, 1000))
+            cfg = dataclasses.replace(cfg, mc=dataclasses.replace(cfg.mc, keep_trajectories=kept))
+            res[dtype] = montecarlo.run(cfg)
+        m64, m32 = _summary_means(res["float64"]), _summary_means(res["float32"])
+        diffs = {k: abs(m64[k] - m32[k]) for k in m64 if m64[k] is not None and m32[k] is not None}
+        worst = max(diffs, key=diffs.get)
+        differs, first, share = [], [], []
+        for c in res["float64"]:
+            u64 = np.asarray(res["float64"][c].kept.u, np.float64)
+            u32 = np.asarray(res["float32"][c].kept.u, np.float64)
+            d = np.any(u64 != u32, axis=2)  # (episodes, steps)
+            differs.append(d.any(axis=1))
+            first += [int(np.argmax(row)) + 1 for row in d if row.any()]
+            share.append(float(np.mean(u64 != u32)))
+        rows.append({
+            "steps": steps,
+            "episodes_per_condition": episodes,
+            "share_episodes_controls_differ": float(np.mean(np.concatenate(differs))),
+            "median_first_differing_step": float(np.median(first)) if first else None,
+            "share_controls_differ": float(np.mean(share)),
+            "largest_statistic_change": {"statistic": worst, "abs": diffs[worst], "float64": m64[worst]},
+            "diverged": {d: {c: int((~r.summaries["finite"]).sum()) for c, r in res[d].items()} for d in res},
+        })
+        r = rows[-1]
+        print(f"  float32 at {steps:>6} steps: controls differ in {r['share_episodes_controls_differ']:.0%} of "
+              f"episodes (median first step {r['median_first_differing_step']}), largest statistic change "
+              f"{diffs[worst]:.3g} ({worst}); diverged {r['diverged']['float32']}", flush=True)
+    return rows
+
+
 def _plot(bench: dict, path: pathlib.Path) -> None:
     from matplotlib.figure import Figure
 
@@ -195,8 +237,15 @@ def main(argv=None) -> int:
         "--memory-episodes", type=int, default=0,
         help="also run this many episodes per condition in a new process and report its peak memory",
     )
+    parser.add_argument("--only-drift", action="store_true",
+                        help="only the float32 drift over 90, 1000 and 10000 steps (writes drift.json)")
     args = parser.parse_args(argv)
     montecarlo.split_host_devices()  # as the carx-jax command does (before JAX starts its backend)
+    if args.only_drift:
+        out = pathlib.Path(args.out)
+        io.write_json(out / "drift.json", json.loads(json.dumps({"horizons": horizon_drift()})))
+        print(f"wrote {out / 'drift.json'}")
+        return 0
     counts = [1, 100] if args.quick else [int(x) for x in args.episodes.split(",")]
     import jax
 
@@ -234,6 +283,7 @@ def main(argv=None) -> int:
     f32 = bench["float32"]
     print(f"  float32: {f32['speedup_float32']:.2f}x the float64 speed; largest statistic change "
           f"{f32['largest_statistic_change']['abs']:.2e} ({f32['largest_statistic_change']['statistic']})", flush=True)
+    bench["float32_horizons"] = horizon_drift(episodes=50 if args.quick else 200)
     steps_rows = []
     for steps in (30, 90, 270):
         r = time_engine(1000 if not args.quick else 100, steps=steps)

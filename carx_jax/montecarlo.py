@@ -489,9 +489,10 @@ def _run_jobs(cfgs: list[ExperimentConfig], run_dirs: list, vectorize: bool) -> 
     cfg = cfgs[0]
     if cfg.dtype == "float32":
         log.warning(
-            "dtype=float32: measured on the paper experiment, float32 changes the chosen controls of almost every "
-            "episode within 90 steps and moves summary statistics by up to 0.25 nats (README, Benchmark); "
-            "use float64 for results"
+            "dtype=float32: measured on the paper experiment (carx-jax-bench), float32 chooses other controls than "
+            "float64 in every episode, from step 4 on, and moves summary means by 0.24, 0.18 and 0.11 nats at 90, "
+            "1000 and 10000 steps, far outside their 95% CIs; no horizon makes it safe (README, "
+            "Reliability): use float64 for results"
         )
     conditions = cfg.conditions
     specs = tuple(make_spec(cfg.with_condition(c)) for c in conditions)

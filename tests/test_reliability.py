@@ -317,4 +317,4 @@ def test_float32_warning_names_the_horizon(caplog):
     with caplog.at_level(logging.WARNING, logger="carx_jax.montecarlo"):
         montecarlo.run(cfg)
     text = " ".join(r.getMessage() for r in caplog.records)
-    assert "float32" in text and "float64" in text and "README" in text
+    assert "float32" in text and "float64" in text and "README" in text and "10000 steps" in text
