@@ -26,7 +26,7 @@ from carx_jax.config import (  # noqa: E402
 from carx_jax.episode import episode_noise, make_episode, rollout, simulate  # noqa: E402
 from carx_jax.types import Trajectory  # noqa: E402
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "AgentConfig",

@@ -34,8 +34,10 @@ from carx_jax import io, montecarlo, stats
 from carx_jax.config import ExperimentConfig
 
 
-def _cfg(episodes: int, steps: int = 90, dtype: str = "float64", chunk: int = 2000) -> ExperimentConfig:
+def _cfg(episodes: int, steps: int = 90, dtype: str = "float64", chunk: int | None = None) -> ExperimentConfig:
+    """The paper experiment with the default chunk size (as ``carx-jax`` runs it), no figures."""
     base = ExperimentConfig(episodes=episodes, steps=steps, dtype=dtype)
+    chunk = base.mc.chunk_size if chunk is None else chunk
     return dataclasses.replace(
         base,
         mc=dataclasses.replace(base.mc, chunk_size=min(chunk, episodes), progress="off", keep_trajectories=0),

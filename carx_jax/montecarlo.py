@@ -230,8 +230,11 @@ class Progress:
 
 
 def fingerprint(cfg: ExperimentConfig) -> dict[str, Any]:
-    """The part of a config that decides a run's numbers and its chunk files."""
-    return _without(cfg, _NOT_IN_FINGERPRINT)
+    """The part of a config that decides a run's numbers and its chunk files, and the
+    engine version that computed them (chunks of another version are not mixed in)."""
+    import carx_jax
+
+    return {**_without(cfg, _NOT_IN_FINGERPRINT), "engine_version": carx_jax.__version__}
 
 
 # ...and, beyond those, the ones that do not change any result file (summary.json holds the rest).

@@ -52,9 +52,9 @@ conditions:
 - coupled
 - uncoupled
 mc:
-  chunk_size: 2000
+  chunk_size: 1000
   keep_trajectories: 16
-  progress: auto
+  progress: log
   log_every_s: 10.0
   vectorize_sweep: false
   shard: true

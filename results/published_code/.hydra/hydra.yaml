@@ -114,10 +114,11 @@ hydra:
     - hydra.mode=RUN
     task:
     - experiment=published_code
+    - mc.progress=log
   job:
     name: carx-jax
     chdir: false
-    override_dirname: experiment=published_code
+    override_dirname: experiment=published_code,mc.progress=log
     id: ???
     num: ???
     config_name: config

@@ -1,1 +1,2 @@
 - experiment=published_code
+- mc.progress=log

@@ -108,11 +108,14 @@ hydra:
   env: {}
   mode: MULTIRUN
   searchpath: []
-  callbacks: {}
+  callbacks:
+    carx_jax_sweep_failures:
+      _target_: carx_jax.cli.SweepFailures
   output_subdir: .hydra
   overrides:
     hydra:
     - hydra.sweep.dir=results/sweeps/coupling_integrator
+    - +hydra.callbacks.carx_jax_sweep_failures._target_=carx_jax.cli.SweepFailures
     - hydra.mode=MULTIRUN
     task:
     - +sweep=coupling_integrator
@@ -216,7 +219,7 @@ conditions:
 - coupled
 - uncoupled
 mc:
-  chunk_size: 2000
+  chunk_size: 1000
   keep_trajectories: 16
   progress: auto
   log_every_s: 10.0

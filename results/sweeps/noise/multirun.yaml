@@ -107,11 +107,14 @@ hydra:
   env: {}
   mode: MULTIRUN
   searchpath: []
-  callbacks: {}
+  callbacks:
+    carx_jax_sweep_failures:
+      _target_: carx_jax.cli.SweepFailures
   output_subdir: .hydra
   overrides:
     hydra:
     - hydra.sweep.dir=results/sweeps/noise
+    - +hydra.callbacks.carx_jax_sweep_failures._target_=carx_jax.cli.SweepFailures
     - hydra.mode=MULTIRUN
     task:
     - +sweep=noise
@@ -215,7 +218,7 @@ conditions:
 - coupled
 - uncoupled
 mc:
-  chunk_size: 2000
+  chunk_size: 1000
   keep_trajectories: 16
   progress: auto
   log_every_s: 10.0

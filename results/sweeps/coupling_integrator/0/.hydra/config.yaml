@@ -52,7 +52,7 @@ conditions:
 - coupled
 - uncoupled
 mc:
-  chunk_size: 2000
+  chunk_size: 1000
   keep_trajectories: 16
   progress: auto
   log_every_s: 10.0

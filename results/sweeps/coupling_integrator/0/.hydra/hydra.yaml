@@ -108,11 +108,14 @@ hydra:
   env: {}
   mode: MULTIRUN
   searchpath: []
-  callbacks: {}
+  callbacks:
+    carx_jax_sweep_failures:
+      _target_: carx_jax.cli.SweepFailures
   output_subdir: .hydra
   overrides:
     hydra:
     - hydra.sweep.dir=results/sweeps/coupling_integrator
+    - +hydra.callbacks.carx_jax_sweep_failures._target_=carx_jax.cli.SweepFailures
     - hydra.mode=MULTIRUN
     task:
     - plant.integrator=verlet

@@ -107,11 +107,14 @@ hydra:
   env: {}
   mode: MULTIRUN
   searchpath: []
-  callbacks: {}
+  callbacks:
+    carx_jax_sweep_failures:
+      _target_: carx_jax.cli.SweepFailures
   output_subdir: .hydra
   overrides:
     hydra:
     - hydra.sweep.dir=results/sweeps/noise
+    - +hydra.callbacks.carx_jax_sweep_failures._target_=carx_jax.cli.SweepFailures
     - hydra.mode=MULTIRUN
     task:
     - plant.obs_noise_var=1e-06
