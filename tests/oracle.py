@@ -419,3 +419,17 @@ def kwargs_from_config(cfg):
         memory_other_y=a.memory_other_y, alpha0=a.alpha0, beta0=a.beta0, lambda0=a.lambda0, eta=a.eta,
         goal_mean=a.goal_mean, goal_var=a.goal_var, n_grid=a.n_grid, terms=a.efe_terms.names(),
     )
+
+
+def batch_posterior(x, y, mu0, lam0, alpha0, beta0):
+    """Closed-form Normal-Gamma posterior of all n rows at once (the textbook formulas).
+
+    Returns (mu, Lambda, alpha, beta) with Lambda = Lambda0 + X'X,
+    mu = Lambda^-1 (Lambda0 mu0 + X'y), alpha = alpha0 + n/2 and
+    beta = beta0 + (y'y + mu0'Lambda0 mu0 - mu'Lambda mu)/2.
+    """
+    lam = lam0 + x.T @ x
+    mu = np.linalg.solve(lam, lam0 @ mu0 + x.T @ y)
+    alpha = alpha0 + 0.5 * len(y)
+    beta = beta0 + 0.5 * (y @ y + mu0 @ lam0 @ mu0 - mu @ lam @ mu)
+    return mu, lam, alpha, beta

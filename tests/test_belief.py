@@ -4,20 +4,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from oracle import batch_posterior
 
 from carx_jax.agent import belief as ng
 
 RTOL = 1e-10
 Z_BOUND = 4.5  # |estimate - truth| / SE for Monte Carlo checks (false alarm ~ 7e-6 each)
-
-
-def batch_posterior(X, y, mu0, lam0, a0, b0):
-    """Normal-Gamma posterior from all n observations at once (textbook form)."""
-    lam = lam0 + X.T @ X
-    mu = np.linalg.solve(lam, lam0 @ mu0 + X.T @ y)
-    a = a0 + 0.5 * len(y)
-    b = b0 + 0.5 * (y @ y + mu0 @ lam0 @ mu0 - mu @ lam @ mu)
-    return mu, lam, a, b
 
 
 def run_filter(X, y, mu0, lam0, a0, b0, jit=True):

@@ -37,6 +37,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
+from oracle import batch_posterior
 from oracle import efe_grid as oracle_efe_grid
 
 from carx_jax.agent import belief as ng
@@ -117,15 +118,6 @@ def filter_scan(d: int):
     return jax.jit(run)
 
 
-def batch_posterior(x, y, mu0, lam0, alpha0, beta0):
-    """Closed-form Normal-Gamma posterior of all rows at once (the textbook formulas)."""
-    lam = lam0 + x.T @ x
-    mu = np.linalg.solve(lam, lam0 @ mu0 + x.T @ y)
-    alpha = alpha0 + 0.5 * len(y)
-    beta = beta0 + 0.5 * (y @ y + mu0 @ lam0 @ mu0 - mu @ lam @ mu)
-    return lam, mu, alpha, beta
-
-
 def filter_errors(case):
     """Per prefix k: (name, error, scale) of every quantity compared with a rounding bound."""
     mu0, lam0, alpha0, beta0, x, y = case
@@ -156,7 +148,7 @@ def filter_errors(case):
         a_prev, b_prev = alpha[k - 1], beta[k - 1]
 
         xk, yk = x[:k], y[:k]
-        lam_b, mu_b, alpha_b, beta_b = batch_posterior(xk, yk, mu0, lam0, alpha0, beta0)
+        mu_b, lam_b, alpha_b, beta_b = batch_posterior(xk, yk, mu0, lam0, alpha0, beta0)
         assert abs(alpha[k - 1] - alpha_b) <= k * EPS * alpha_b  # k roundings of alpha + 1/2
         norm_lam = np.linalg.norm(lam_b, 2)
         # Lambda: k rank-one updates, each exact up to a few roundings relative to |Lambda_k|
