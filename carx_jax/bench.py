@@ -27,6 +27,7 @@ import subprocess
 import sys
 import time
 
+import jax
 import numpy as np
 
 import carx_jax
@@ -48,6 +49,9 @@ def _cfg(episodes: int, steps: int = 90, dtype: str = "float64", chunk: int | No
 def time_engine(episodes: int, steps: int = 90, dtype: str = "float64") -> dict:
     """First (compiling) and second (warm) call of the engine, both conditions."""
     cfg = _cfg(episodes, steps, dtype)
+    # a first call compiles: forget what earlier measurements of the same shapes compiled
+    montecarlo.chunk_function.cache_clear()
+    jax.clear_caches()
     t0 = time.perf_counter()
     montecarlo.run(cfg)
     first = time.perf_counter() - t0
@@ -249,9 +253,9 @@ def main(argv=None) -> int:
         print(f"wrote {out / 'drift.json'}")
         return 0
     counts = [1, 100] if args.quick else [int(x) for x in args.episodes.split(",")]
-    import jax
 
-    bench: dict = {"device": str(jax.devices()[0]), "cpu_count": os.cpu_count(), "jax": jax.__version__}
+    bench: dict = {"device": str(jax.devices()[0]), "devices": len(jax.devices()), "cpu_count": os.cpu_count(),
+                   "jax": jax.__version__}
     print(f"carx-jax-bench on {bench['device']} ({os.cpu_count()} cores)", flush=True)
     rows = []
     for n in counts:

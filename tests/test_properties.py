@@ -138,9 +138,8 @@ def filter_errors(case):
         assert np.all(np.isfinite(L))
         assert np.all(np.triu(L, 1) == 0.0), k
         assert np.all(np.diag(L) > 0.0), k
-        # the module's Lambda = L L': symmetric up to the rounding of a d-term sum (XLA's dot need not
-        # round (i, j) and (j, i) alike, so not to the bit: 1 ulp seen)
-        assert np.abs(P - P.T).max() <= d * EPS * np.abs(P).max(), k
+        # the module's Lambda = L L': exactly symmetric (XLA's product alone was 1 ulp off, inside jit)
+        assert np.array_equal(P, P.T), k
         assert np.all(np.linalg.eigvalsh(P) > 0.0), k
         # alpha: + 1/2 per observation, exactly (the same float addition); beta > 0 and never shrinks
         assert alpha[k - 1] == np.float64(a_prev) + 0.5, k

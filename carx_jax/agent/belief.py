@@ -60,8 +60,13 @@ def init(mean0: Array, precision0: Array, alpha0: Array, beta0: Array) -> Normal
 
 
 def precision(belief: NormalGamma) -> Array:
-    """Lambda = L L'."""
-    return belief.chol @ belief.chol.T
+    """Lambda = L L', exactly symmetric (the lower triangle mirrored from the upper one).
+
+    XLA's product need not round (i, j) and (j, i) alike inside a compiled function.
+    """
+    full = belief.chol @ belief.chol.T
+    upper = jnp.triu(full)
+    return upper + jnp.triu(full, 1).T
 
 
 def forward(chol: Array, b: Array) -> Array:
