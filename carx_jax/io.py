@@ -8,8 +8,10 @@ import contextlib
 import json
 import os
 import pathlib
+import signal
 import socket
 import tempfile
+import threading
 import time
 from collections.abc import Mapping
 from typing import Any
@@ -41,23 +43,50 @@ def atomic_path(path: str | os.PathLike, suffix: str = ""):
     """
     path = pathlib.Path(path)
     _make_folder(path.parent)
+    with deferred_signals():  # SIGINT/SIGTERM wait until the file is in place or removed
+        try:
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix + ".tmp", dir=path.parent)
+            os.close(fd)
+            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; results are ordinary files
+        except OSError as err:
+            raise WriteError(f"cannot write {path}: {err.strerror or err}") from None
+        try:
+            yield pathlib.Path(tmp)
+            os.replace(tmp, path)
+        except OSError as err:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise WriteError(f"cannot write {path}: {err.strerror or err}; an earlier {path.name} is untouched") from None
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
+
+
+@contextlib.contextmanager
+def deferred_signals(signums=(signal.SIGINT, signal.SIGTERM)):
+    """Hold SIGINT and SIGTERM back for the block; deliver them (to the previous handlers) after it.
+
+    A KeyboardInterrupt raised between two statements of a file write could leave
+    a temporary behind; with this, an interrupted run stops between files. Main
+    thread only (elsewhere Python runs no signal handlers): elsewhere a no-op.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous = {s: signal.signal(s, lambda signum, frame: caught.append(signum)) for s in signums}
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix + ".tmp", dir=path.parent)
-        os.close(fd)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; results are ordinary files
-    except OSError as err:
-        raise WriteError(f"cannot write {path}: {err.strerror or err}") from None
-    try:
-        yield pathlib.Path(tmp)
-        os.replace(tmp, path)
-    except OSError as err:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise WriteError(f"cannot write {path}: {err.strerror or err}; an earlier {path.name} is untouched") from None
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        for s in dict.fromkeys(caught):  # each signal once, in arrival order
+            handler = previous[s]
+            if callable(handler):
+                handler(s, None)
+            elif handler == signal.SIG_DFL:
+                signal.raise_signal(s)
 
 
 def _umask() -> int:
