@@ -54,7 +54,9 @@ class EpisodeParams(NamedTuple):
 
     ``log_norm[k]`` is ln Gamma(alpha_k + 1/2) - ln Gamma(alpha_k) with alpha_k = alpha0 + k/2,
     the filter's alpha when scoring reading k + 1 (the same in every episode; a host
-    table keeps the surprise free of XLA's lgamma round-off). ``features`` (agents, D) bool, or None for all: the regressor slots an agent
+    table keeps the surprise free of XLA's lgamma round-off).
+
+    ``features`` (agents, D) bool, or None for all: the regressor slots an agent
     uses; the others are set to exactly 0. With False on the other agents' output
     slots, the coupled layout runs uncoupled agents (see :func:`layout_spec`).
     """
