@@ -154,7 +154,7 @@ def folder_lock(folder: str | os.PathLike):
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
-        holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "unknown"
+        holder = _holder(fd)
         os.close(fd)
         raise FolderBusyError(
             f"{folder} is in use by another carx-jax run ({holder}); wait for it to finish or use another folder"
@@ -167,6 +167,11 @@ def folder_lock(folder: str | os.PathLike):
     finally:
         fd, depth = _held.pop(key)
         os.close(fd)  # releases the lock
+
+
+def _holder(fd: int) -> str:
+    """The lock file's text: who holds it, as :func:`folder_lock` wrote it."""
+    return os.pread(fd, 200, 0).decode(errors="replace").strip() or "unknown"
 
 
 def folder_holder(folder: str | os.PathLike) -> str | None:
@@ -185,7 +190,7 @@ def folder_holder(folder: str | os.PathLike) -> str | None:
     try:
         fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
     except OSError:
-        return os.pread(fd, 200, 0).decode(errors="replace").strip() or "unknown"
+        return _holder(fd)
     finally:
         os.close(fd)
     return None

@@ -343,7 +343,7 @@ def split_host_devices(environ=None) -> None:
 
     The Monte Carlo engine shards each chunk's episodes over all local devices
     (``mc.shard``); on a CPU this splits the work over the cores explicitly, which
-    measured 20-25% faster on 2 cores than XLA's own threading alone. Results do not
+    measured about 23% faster on 2 cores than XLA's own threading alone. Results do not
     depend on the device count, to the bit (tested). Must run before JAX starts its
     backend; set ``XLA_FLAGS=--xla_force_host_platform_device_count=1`` to opt out.
     """

@@ -97,9 +97,12 @@ def test_killed_run_leaves_complete_chunks_and_resumes_to_the_same_bytes(tmp_pat
         assert "interrupted" in err and "Traceback" not in err
         assert not list((run_dir / "chunks").glob(".*.tmp")), "a clean stop leaves no partial file"
     assert not (run_dir / "summary.json").exists()
-    for path in saved:  # every chunk file on disk is complete and readable
+    for i, path in enumerate(saved):  # every chunk file on disk is complete and readable, in order
         with np.load(path) as data:
-            assert "episodes" in data.files and all(data[k].size >= 0 for k in data.files)
+            lo, hi = (int(v) for v in data["episodes"])
+            assert (lo, hi) == (16 * i, 16 * (i + 1)), path
+            for c in ("coupled", "uncoupled"):
+                assert data[f"{c}/mean_surprise"].shape == (16, 2) and data[f"{c}/finite"].all(), path
     again = run_cli(run_dir, LONG, cache)
     assert again.returncode == 0, again.stderr
     assert f"loaded {len(saved)} of {total} chunks" in again.stdout  # Hydra logs to stdout

@@ -26,6 +26,7 @@ lowest index, which decides the first exploratory move (the negative one).
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -72,8 +73,15 @@ def grid_table(u_min: float, u_max: float, n: int) -> np.ndarray:
     where XLA may fuse a multiply-add in one place and not in another). The limits
     must be concrete numbers (they are static settings of the agent).
     """
-    lo, hi = _concrete(u_min, "u_min"), _concrete(u_max, "u_max")
-    return np.clip(0.5 * (hi + lo) + 0.5 * (hi - lo) * grid_unit(n), lo, hi)
+    return _grid_table(_concrete(u_min, "u_min"), _concrete(u_max, "u_max"), n)
+
+
+@functools.lru_cache(maxsize=64)
+def _grid_table(lo: float, hi: float, n: int) -> np.ndarray:
+    # built once per (limits, n): act looks it up several times while tracing
+    table = np.clip(0.5 * (hi + lo) + 0.5 * (hi - lo) * grid_unit(n), lo, hi)
+    table.flags.writeable = False  # shared by every caller
+    return table
 
 
 def _concrete(value, name: str) -> float:
