@@ -50,7 +50,7 @@ def time_engine(episodes: int, steps: int = 90, dtype: str = "float64") -> dict:
     """First (compiling) and second (warm) call of the engine, both conditions."""
     cfg = _cfg(episodes, steps, dtype)
     # a first call compiles: forget what earlier measurements of the same shapes compiled
-    montecarlo.chunk_function.cache_clear()
+    montecarlo.clear_compiled()
     jax.clear_caches()
     t0 = time.perf_counter()
     montecarlo.run(cfg)

@@ -236,12 +236,15 @@ def batched_episodes(spec: EpisodeSpec) -> Callable[[EpisodeParams, Array], Traj
     return jax.jit(make_batch(spec, per_episode_features=True))
 
 
-@functools.partial(jax.jit, static_argnames=("steps", "n_agents"))
-def draw_noise(seed: Array, episode_ids: Array, steps: int, n_agents: int) -> Array:
-    """Traced form of :func:`episode_noise` (float64), for use inside compiled functions."""
+def draw_noise_traced(seed: Array, episode_ids: Array, steps: int, n_agents: int) -> Array:
+    """Standard-normal noise (len(ids), steps + 1, agents) in float64, episode e from
+    ``fold_in(key(seed), e)``: the traceable form of :func:`episode_noise`."""
     root = jax.random.key(seed)
     draw = lambda e: jax.random.normal(jax.random.fold_in(root, e), (steps + 1, n_agents), jnp.float64)  # noqa: E731
     return jax.vmap(draw)(episode_ids)
+
+
+draw_noise = jax.jit(draw_noise_traced, static_argnames=("steps", "n_agents"))
 
 
 def episode_noise(seed: int, episode_ids, steps: int, n_agents: int, dtype="float64") -> Array:

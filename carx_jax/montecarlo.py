@@ -18,6 +18,7 @@ the current one, in anything that changes results, is refused.
 
 from __future__ import annotations
 
+import concurrent.futures
 import contextlib
 import functools
 import json
@@ -37,9 +38,8 @@ import numpy as np
 
 from carx_jax import io
 from carx_jax.config import ExperimentConfig, to_dict
-from carx_jax.episode import BATCH_MULTIPLE, EpisodeParams, EpisodeSpec, make_batch, make_params, make_spec
-from carx_jax.episode import features, layout_spec
-from carx_jax.episode import draw_noise
+from carx_jax.episode import BATCH_MULTIPLE, EpisodeParams, EpisodeSpec, episode_functions, make_params, make_spec
+from carx_jax.episode import draw_noise_traced, features, layout_spec
 from carx_jax.types import Array, Trajectory
 
 log = logging.getLogger(__name__)
@@ -70,39 +70,59 @@ class ConditionResult(NamedTuple):
     compile_seconds: float  # of which the first call (compilation and one chunk)
 
 
-# --------------------------------------------------------------------------- per-episode summary (JAX)
+# --------------------------------------------------------------------------- per-episode summary
 
 
-def episode_summary(traj: Trajectory, goal_mean: Array, settle_tol: Array) -> dict[str, Array]:
-    """Per-episode summary of one episode's Trajectory (steps, agents).
+class Tally(NamedTuple):
+    """Per-episode running totals, carried through the time scan beside the episode."""
+
+    surprise: Array  # (agents,) sum over the steps so far, in order
+    goal_nll: Array  # (agents,)
+    inside: Array  # (agents,) int32: steps since the last one outside the settling band
+    finite: Array  # () bool: every value recorded so far is finite
+
+
+def tally_start(n_agents: int, dtype) -> Tally:
+    zero = jnp.zeros((n_agents,), dtype)
+    return Tally(zero, zero, jnp.zeros((n_agents,), jnp.int32), jnp.asarray(True))
+
+
+def tally_step(tally: Tally, out: Trajectory, goal_mean: Array, settle_tol: Array) -> Tally:
+    """Add one step of one episode: sums in step order (``0 + x_1 + x_2 + ...``), the run of
+    steps inside the band at the end, and whether anything was not finite."""
+    inside = jnp.abs(out.y - goal_mean) < settle_tol
+    finite = tally.finite & jnp.all(jnp.stack([jnp.all(jnp.isfinite(f)) for f in out]))
+    return Tally(
+        surprise=tally.surprise + out.surprise,
+        goal_nll=tally.goal_nll + out.goal_nll,
+        inside=jnp.where(inside, tally.inside + 1, 0),
+        finite=finite,
+    )
+
+
+def episode_summaries(tally: Tally, final_z, final_u, steps: int, goal_mean) -> dict[str, np.ndarray]:
+    """Per-episode summaries (host) from the tallies and the last step's positions and controls.
 
     ``settle_step`` is the 1-based step k from which |y_j - m*| < tol for every j >= k
     (-1 when the last reading is outside the tolerance); ``finite`` is False when any
-    recorded value is not finite (a diverged episode).
+    recorded value is not finite (a diverged episode). Means are sum * (1/steps), in the
+    run's dtype.
     """
-    steps = traj.y.shape[0]
-    inside = jnp.abs(traj.y - goal_mean) < settle_tol
-    trailing = jnp.sum(jnp.cumprod(inside[::-1], axis=0), axis=0)  # steps inside the band at the end
-    settle = jnp.where(trailing > 0, steps - trailing + 1, -1).astype(jnp.int32)
-    finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(f)) for f in traj]))
-    return {
-        "mean_surprise": sequential_sum(traj.surprise) / steps,
-        "mean_goal_nll": sequential_sum(traj.goal_nll) / steps,
-        "final_position": traj.z[-1],
-        "final_error": jnp.abs(traj.z[-1] - goal_mean),
-        "final_control": traj.u[-1],
-        "settle_step": settle,
-        "finite": finite,
-    }
-
-
-def sequential_sum(x: Array) -> Array:
-    """Sum over the leading axis, one element after the other.
-
-    ``jnp.sum`` under vmap lets XLA reorder the additions depending on the batch
-    size; a scan of elementwise additions fixes the order.
-    """
-    return jax.lax.scan(lambda acc, row: (acc + row, None), jnp.zeros_like(x[0]), x)[0]
+    s = np.asarray(tally.surprise)
+    dtype = s.dtype
+    per_step = dtype.type(1) / dtype.type(steps)
+    inside = np.asarray(tally.inside)
+    z = np.array(final_z)
+    with np.errstate(invalid="ignore", over="ignore"):
+        return {
+            "mean_surprise": s * per_step,
+            "mean_goal_nll": np.asarray(tally.goal_nll) * per_step,
+            "final_position": z,
+            "final_error": np.abs(z - np.asarray(goal_mean, dtype)),
+            "final_control": np.array(final_u),
+            "settle_step": np.where(inside > 0, steps - inside + 1, -1).astype(np.int32),
+            "finite": np.array(tally.finite),
+        }
 
 
 def shared_spec(specs: tuple[EpisodeSpec, ...]) -> EpisodeSpec:
@@ -120,37 +140,121 @@ def condition_params(specs: tuple[EpisodeSpec, ...], params: list[EpisodeParams]
     return params[0]._replace(features=jnp.asarray(np.stack([features(s) for s in specs])))
 
 
-@functools.lru_cache(maxsize=32)
-def chunk_function(specs: tuple[EpisodeSpec, ...], n_devices: int, jobs: int = 0):
-    """Jitted ``(params, seed, ids, settle_tol) -> [(Trajectory, summaries)] per spec``.
+class ChunkProgram(NamedTuple):
+    """The three functions that run a chunk (see :func:`chunk_program`)."""
 
-    Every condition of a chunk runs in one compiled function on the same noise, drawn
-    inside from ``fold_in(key(seed), id)``, and nothing but the episode ids crosses to
-    the device. The conditions share one program (:func:`shared_spec`) and run side
-    by side on the episode axis, each with its regressor mask (``params`` comes from
-    :func:`condition_params`): one compilation serves all conditions. With ``jobs > 0``
-    the params and settle_tol carry a leading axis of that many sweep values
-    (``mc.vectorize_sweep``) and every output gains that axis; the noise is shared by all of them.
+    prepare: Any  # params -> plant constants, once per run
+    noise: Any  # (seed, ids) -> (steps + 1, episodes, agents) standard-normal noise
+    run: Any  # (params, prepared, noise, settle_tol) -> ChunkOutput
+
+
+class ChunkOutput(NamedTuple):
+    """What a chunk sends back, per lane (lane e * C + c: episode e under condition c)."""
+
+    steps: Array  # (lanes, len(STEP_FIELDS), steps, agents): the per-step fields, 0 in diverged episodes
+    tally: Tally  # (lanes, ...)
+    final_z: Array  # (lanes, agents) positions after the last step
+    final_u: Array  # (lanes, agents) the last controls
+    kept: Trajectory  # (steps, kept lanes, agents): full trajectories of the first lanes only
+
+
+@functools.lru_cache(maxsize=32)
+def chunk_program(specs: tuple[EpisodeSpec, ...], n_devices: int, jobs: int = 0, keep: int = 0) -> ChunkProgram:
+    """The jitted functions that run chunks of every condition of ``specs`` on common noise.
+
+    * ``prepare(params)``: the plant's per-step constants (run once per run);
+    * ``noise(seed, ids)``: episode e's noise from ``fold_in(key(seed), e)``, time-major;
+    * ``run(params, prepared, noise, settle_tol)``: every condition of every episode,
+      side by side, as one scan over time that also keeps each episode's :class:`Tally`;
+      it returns a :class:`ChunkOutput`, with full trajectories of the first ``keep``
+      episodes of the chunk only.
+
+    The conditions share one program (:func:`shared_spec`): lane ``e * C + c`` of the
+    batch is episode e under condition c, with that condition's regressor mask
+    (``params`` comes from :func:`condition_params`), so one compilation serves all
+    conditions and a device's episodes stay on it under every condition. Three
+    programs rather than one, so that they compile side by side
+    (:func:`compile_program`); nothing but the episode ids crosses to the device. With
+    ``jobs > 0`` the params and settle_tol carry a leading axis of that many sweep
+    values (``mc.vectorize_sweep``), and so do the outputs; the noise is shared.
     """
-    batch = make_batch(shared_spec(specs), per_episode_features=True)
-    steps, n_agents, dtype = specs[0].steps, specs[0].agent.memory.n_agents, specs[0].dtype
-    summarize = jax.vmap(episode_summary, in_axes=(0, None, None))
+    spec = shared_spec(specs)
+    fns = episode_functions(spec)
+    axes = EpisodeParams(plant=None, agent=None, log_norm=None, features=0)
+    start = jax.vmap(fns.start, in_axes=(axes, 0))
+    step = jax.vmap(fns.step, in_axes=(axes, None, 0, 0, None))
+    tally = jax.vmap(tally_step, in_axes=(0, 0, None, None))
+    steps, n_agents, dtype = spec.steps, spec.agent.memory.n_agents, spec.dtype
     n_cond = len(specs)
 
-    def run(params, seed, ids, settle_tol):
-        noise = draw_noise(seed, ids, steps, n_agents).astype(dtype)
-        if n_devices > 1:
-            mesh = jax.sharding.Mesh(np.asarray(jax.local_devices()[:n_devices]), ("episodes",))
-            noise = jax.lax.with_sharding_constraint(
-                noise, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("episodes"))
-            )
-        n = noise.shape[0]
-        both = params._replace(features=jnp.repeat(params.features, n, axis=0))
-        traj = batch(both, jnp.concatenate([noise] * n_cond))
-        summ = summarize(traj, params.agent.goal_mean, settle_tol)
-        return [jax.tree.map(lambda a, c=c: a[c * n : (c + 1) * n], (traj, summ)) for c in range(n_cond)]
+    def noise(seed, ids):
+        return jnp.moveaxis(draw_noise_traced(seed, ids, steps, n_agents), 1, 0).astype(dtype)
 
-    return jax.jit(jax.vmap(run, in_axes=(0, None, None, 0)) if jobs else run)
+    def run(params, prepared, noise, settle_tol):
+        lanes = jnp.repeat(noise, n_cond, axis=1)  # lane e * C + c: episode e under condition c
+        params = params._replace(features=jnp.tile(params.features, (noise.shape[1], 1, 1)))
+        goal = params.agent.goal_mean
+
+        def body(carry, xs):
+            episode, acc = carry
+            episode, out = step(params, prepared, episode, *xs)
+            return (episode, tally(acc, out, goal, settle_tol)), out
+
+        acc = jax.vmap(lambda _: tally_start(n_agents, dtype))(lanes[0])
+        (_, acc), traj = jax.lax.scan(body, (start(params, lanes[0]), acc), (lanes[1:], params.log_norm))
+        fields = jnp.stack([getattr(traj, attr) for attr in STEP_FIELDS.values()], axis=1)  # (steps, F, lanes, agents)
+        fields = jnp.where(acc.finite[:, None, None, None], jnp.transpose(fields, (2, 1, 0, 3)), 0.0)
+        kept = Trajectory(*(f[:, : keep * n_cond] for f in traj))
+        return ChunkOutput(fields, acc, traj.z[-1], traj.u[-1], kept)
+
+    if jobs:
+        prepare, run = jax.vmap(fns.prepare), jax.vmap(run, in_axes=(0, 0, None, 0))
+    else:
+        prepare = fns.prepare
+    if n_devices == 1:
+        return ChunkProgram(jax.jit(prepare), jax.jit(noise), jax.jit(run))
+    mesh = jax.sharding.Mesh(np.asarray(jax.local_devices()[:n_devices]), ("episodes",))
+    shard = lambda *axes: jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(*axes))  # noqa: E731
+    lead = [None] * (1 if jobs else 0)
+    return ChunkProgram(
+        prepare=jax.jit(prepare, out_shardings=shard()),  # replicated
+        noise=jax.jit(noise, out_shardings=shard(None, "episodes")),
+        run=jax.jit(run, out_shardings=ChunkOutput(*([shard(*lead, "episodes")] * 4), shard())),
+    )
+
+
+_COMPILED: dict = {}
+
+
+def compile_program(
+    specs: tuple[EpisodeSpec, ...], n_devices: int, jobs: int, params: EpisodeParams, tol: Array, batch: int, keep: int
+) -> ChunkProgram:
+    """:func:`chunk_program` compiled for chunks of ``batch`` episodes (kept for the process).
+
+    ``prepare`` and ``noise`` compile in a background thread while ``run`` is traced:
+    tracing is Python on one core, XLA compiles on all of them, so their compilation
+    leaves the critical path.
+    """
+    shapes = tuple((a.shape, str(a.dtype)) for a in jax.tree.leaves((params, tol)))
+    key = (specs, n_devices, jobs, batch, keep, shapes)
+    if key not in _COMPILED:
+        prog = chunk_program(specs, n_devices, jobs, keep)
+        seed = jax.ShapeDtypeStruct((), jnp.uint32)
+        ids = jax.ShapeDtypeStruct((batch,), jnp.uint32)
+        with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
+            prepare_low = prog.prepare.lower(params)
+            prepare = pool.submit(prepare_low.compile)
+            noise_low = prog.noise.lower(seed, ids)
+            noise = pool.submit(noise_low.compile)
+            run = prog.run.lower(params, prepare_low.out_info, noise_low.out_info, tol).compile()
+            _COMPILED[key] = ChunkProgram(prepare.result(), noise.result(), run)
+    return _COMPILED[key]
+
+
+def clear_compiled() -> None:
+    """Forget the compiled chunk programs: the next run compiles (or loads the cache) again."""
+    _COMPILED.clear()
+    chunk_program.cache_clear()
 
 
 # --------------------------------------------------------------------------- per-step accumulation (host)
@@ -164,14 +268,27 @@ class StepAccumulator:
         self.s2 = {f: np.zeros((steps, agents)) for f in STEP_FIELDS}
         self.n = np.zeros((steps,), np.int64)
 
-    @np.errstate(over="ignore")
-    def add(self, traj: Trajectory, finite: np.ndarray) -> None:
-        keep = finite[:, None, None]
-        for name, attr in STEP_FIELDS.items():  # (finite but huge values may still overflow s2: inf, not NaN)
-            x = np.where(keep, np.asarray(getattr(traj, attr), np.float64), 0.0)
-            # cumsum is a sequential sum: the same additions in the same order whatever the chunking
-            self.s1[name] = np.cumsum(np.concatenate([self.s1[name][None], x]), axis=0)[-1].copy()
-            self.s2[name] = np.cumsum(np.concatenate([self.s2[name][None], x * x]), axis=0)[-1].copy()
+    @np.errstate(over="ignore")  # finite but huge values may still overflow s2: inf, not NaN
+    def add(self, fields: np.ndarray, finite: np.ndarray) -> None:
+        """Add episodes in order: ``fields`` (episodes, len(STEP_FIELDS), steps, agents),
+        0 where an episode diverged (``finite`` False).
+
+        The episodes go into one C-ordered buffer below a first row that holds the sums
+        so far, and ``np.add.reduce`` down that outer axis adds them one after the other
+        (NumPy sums pairwise only along the fast axis): the same additions in the same
+        order whatever the chunking.
+        """
+        names = list(STEP_FIELDS)
+        buf = np.empty((len(fields) + 1,) + fields.shape[1:])
+        buf[1:] = fields
+        for sums, square in ((self.s1, False), (self.s2, True)):
+            if square:
+                np.square(buf[1:], out=buf[1:])
+            for k, name in enumerate(names):
+                buf[0, k] = sums[name]
+            total = np.add.reduce(buf, axis=0)
+            for k, name in enumerate(names):
+                sums[name] = total[k].copy()
         self.n = self.n + int(finite.sum())
 
     def state(self) -> dict[str, np.ndarray]:
@@ -422,20 +539,25 @@ class _Job:
             self.kept[c].append(Trajectory(*(data[f"{c}/kept_{f}"] for f in Trajectory._fields)))
             self.accs[c].load({k.split("/", 1)[1]: v for k, v in data.items() if k.startswith(f"{c}/acc_")})
 
-    def add(self, index: int, lo: int, hi: int, keep: int, out) -> None:
+    def add(self, index: int, lo: int, hi: int, keep: int, out: ChunkOutput) -> None:
+        """Take chunk ``index`` (episodes [lo, hi)) from its lanes, lane e * C + c (see
+        :func:`chunk_program`); ``out.kept`` holds the chunk's first ``keep`` episodes."""
         record: dict[str, np.ndarray] = {"episodes": np.asarray([lo, hi])}
+        n = hi - lo
         n_keep = max(0, min(keep, hi) - lo)
-        for c, (traj, summ) in zip(self.cfg.conditions, out):
-            traj = Trajectory(*(np.asarray(f)[: hi - lo] for f in traj))
-            # copies, not views: a view would keep the whole chunk's arrays alive
-            summ = {k: np.array(v[: hi - lo]) for k, v in summ.items()}
-            self.accs[c].add(traj, summ["finite"])
-            kept_part = Trajectory(*(np.array(f[:n_keep]) for f in traj))
-            self.parts[c].append(summ)
-            self.kept[c].append(kept_part)
-            record.update({f"{c}/{k}": v for k, v in summ.items()})
-            record.update({f"{c}/kept_{f}": getattr(kept_part, f) for f in Trajectory._fields})
-            record.update({f"{c}/{k}": v for k, v in self.accs[c].state().items()})
+        n_cond = len(self.cfg.conditions)
+        for c, name in enumerate(self.cfg.conditions):
+            own = lambda a, c=c: a[c::n_cond][:n]  # noqa: E731
+            summ = episode_summaries(
+                Tally(*map(own, out.tally)), own(out.final_z), own(out.final_u), self.cfg.steps, self.cfg.agent.goal_mean
+            )
+            self.accs[name].add(own(out.steps), summ["finite"])
+            kept_part = Trajectory(*(np.ascontiguousarray(np.moveaxis(f[:, c::n_cond][:, :n_keep], 0, 1)) for f in out.kept))
+            self.parts[name].append(summ)
+            self.kept[name].append(kept_part)
+            record.update({f"{name}/{k}": v for k, v in summ.items()})
+            record.update({f"{name}/kept_{f}": getattr(kept_part, f) for f in Trajectory._fields})
+            record.update({f"{name}/{k}": v for k, v in self.accs[name].state().items()})
         if self.run_dir is not None:
             io.write_npz(_chunk_path(self.run_dir, index), record)
 
@@ -534,17 +656,19 @@ def _run_jobs(cfgs: list[ExperimentConfig], run_dirs: list, vectorize: bool) -> 
     if first:
         log.info("loaded %d of %d chunks from the run folder", first, n_chunks)
 
-    fn = chunk_function(specs, n_dev, len(jobs) if vectorize else 0)
+    compile_seconds = 0.0
+    t0 = time.perf_counter()
+    if first < n_chunks:
+        prog = compile_program(specs, n_dev, len(jobs) if vectorize else 0, params, tol, batch, min(keep, batch))
+        prepared = prog.prepare(params)
 
     def launch(index: int):
         """Start chunk ``index`` (JAX dispatches asynchronously: it runs while we store the previous one)."""
         lo = index * size
         ids = np.arange(lo, lo + batch)
         ids[min(size, cfg.episodes - lo) :] = min(lo + size, cfg.episodes) - 1  # pad with the last episode
-        return fn(params, seed, jnp.asarray(ids, jnp.uint32), tol)
+        return prog.run(params, prepared, prog.noise(seed, jnp.asarray(ids, jnp.uint32)), tol)
 
-    compile_seconds = 0.0
-    t0 = time.perf_counter()
     pending = launch(first) if first < n_chunks else None
     for index in range(first, n_chunks):
         lo, hi = index * size, min((index + 1) * size, cfg.episodes)

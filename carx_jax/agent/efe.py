@@ -165,9 +165,9 @@ def choose_candidate(mom, cand, limits, n, belief, params, form, terms, symmetri
     upper = jnp.where(cand >= base, cand, n - 1 - cand)  # the candidate or its mirror, t >= 0
     at = jnp.where(symmetric, upper, cand)
     values = efe_at(mom, control_grid(*limits, n, dtype=mom.m0.dtype)[at], belief, params, form=form, terms=terms)
-    best_any, index_any = lowest_index_min(values, cand)
-    best_sym, neg_upper = lowest_index_min(values, -upper)  # ties: the largest upper index
-    return jnp.where(symmetric, best_sym, best_any), jnp.where(symmetric, n - 1 + neg_upper, index_any)
+    # one reduction: ties go to the lowest index or, while symmetric, to the largest upper index
+    best, key = lowest_index_min(values, jnp.where(symmetric, -upper, cand))
+    return best, jnp.where(symmetric, n - 1 + key, key)
 
 
 def lowest_index_min(values: Array, indices: Array) -> tuple[Array, Array]:
