@@ -155,19 +155,19 @@ class ChunkOutput(NamedTuple):
     tally: Tally  # (lanes, ...)
     final_z: Array  # (lanes, agents) positions after the last step
     final_u: Array  # (lanes, agents) the last controls
-    kept: Trajectory  # (steps, kept lanes, agents): full trajectories of the first lanes only
+    traj: Trajectory  # (steps, lanes, agents): the scan's own output, read only for kept episodes
 
 
 @functools.lru_cache(maxsize=32)
-def chunk_program(specs: tuple[EpisodeSpec, ...], n_devices: int, jobs: int = 0, keep: int = 0) -> ChunkProgram:
+def chunk_program(specs: tuple[EpisodeSpec, ...], n_devices: int, jobs: int = 0) -> ChunkProgram:
     """The jitted functions that run chunks of every condition of ``specs`` on common noise.
 
     * ``prepare(params)``: the plant's per-step constants (run once per run);
     * ``noise(seed, ids)``: episode e's noise from ``fold_in(key(seed), e)``, time-major;
     * ``run(params, prepared, noise, settle_tol)``: every condition of every episode,
       side by side, as one scan over time that also keeps each episode's :class:`Tally`;
-      it returns a :class:`ChunkOutput`, with full trajectories of the first ``keep``
-      episodes of the chunk only.
+      it returns a :class:`ChunkOutput` (the full trajectories stay on the device
+      unless the chunk holds kept episodes).
 
     The conditions share one program (:func:`shared_spec`): lane ``e * C + c`` of the
     batch is episode e under condition c, with that condition's regressor mask
@@ -204,8 +204,7 @@ def chunk_program(specs: tuple[EpisodeSpec, ...], n_devices: int, jobs: int = 0,
         (_, acc), traj = jax.lax.scan(body, (start(params, lanes[0]), acc), (lanes[1:], params.log_norm))
         fields = jnp.stack([getattr(traj, attr) for attr in STEP_FIELDS.values()], axis=1)  # (steps, F, lanes, agents)
         fields = jnp.where(acc.finite[:, None, None, None], jnp.transpose(fields, (2, 1, 0, 3)), 0.0)
-        kept = Trajectory(*(f[:, : keep * n_cond] for f in traj))
-        return ChunkOutput(fields, acc, traj.z[-1], traj.u[-1], kept)
+        return ChunkOutput(fields, acc, traj.z[-1], traj.u[-1], traj)
 
     if jobs:
         prepare, run = jax.vmap(fns.prepare), jax.vmap(run, in_axes=(0, 0, None, 0))
@@ -219,7 +218,7 @@ def chunk_program(specs: tuple[EpisodeSpec, ...], n_devices: int, jobs: int = 0,
     return ChunkProgram(
         prepare=jax.jit(prepare, out_shardings=shard()),  # replicated
         noise=jax.jit(noise, out_shardings=shard(None, "episodes")),
-        run=jax.jit(run, out_shardings=ChunkOutput(*([shard(*lead, "episodes")] * 4), shard())),
+        run=jax.jit(run, out_shardings=ChunkOutput(*([shard(*lead, "episodes")] * 4), shard(*lead, None, "episodes"))),
     )
 
 
@@ -227,25 +226,26 @@ _COMPILED: dict = {}
 
 
 def compile_program(
-    specs: tuple[EpisodeSpec, ...], n_devices: int, jobs: int, params: EpisodeParams, tol: Array, batch: int, keep: int
+    specs: tuple[EpisodeSpec, ...], n_devices: int, jobs: int, params: EpisodeParams, tol: Array, batch: int
 ) -> ChunkProgram:
     """:func:`chunk_program` compiled for chunks of ``batch`` episodes (kept for the process).
 
     ``prepare`` and ``noise`` compile in a background thread while ``run`` is traced:
     tracing is Python on one core, XLA compiles on all of them, so their compilation
-    leaves the critical path.
+    leaves the critical path. The noise compiles at XLA's optimisation level 1: half
+    the compile time, the same bits, and its run time is negligible.
     """
     shapes = tuple((a.shape, str(a.dtype)) for a in jax.tree.leaves((params, tol)))
-    key = (specs, n_devices, jobs, batch, keep, shapes)
+    key = (specs, n_devices, jobs, batch, shapes)
     if key not in _COMPILED:
-        prog = chunk_program(specs, n_devices, jobs, keep)
+        prog = chunk_program(specs, n_devices, jobs)
         seed = jax.ShapeDtypeStruct((), jnp.uint32)
         ids = jax.ShapeDtypeStruct((batch,), jnp.uint32)
         with concurrent.futures.ThreadPoolExecutor(max_workers=1) as pool:
             prepare_low = prog.prepare.lower(params)
             prepare = pool.submit(prepare_low.compile)
             noise_low = prog.noise.lower(seed, ids)
-            noise = pool.submit(noise_low.compile)
+            noise = pool.submit(noise_low.compile, {"xla_backend_optimization_level": 1})
             run = prog.run.lower(params, prepare_low.out_info, noise_low.out_info, tol).compile()
             _COMPILED[key] = ChunkProgram(prepare.result(), noise.result(), run)
     return _COMPILED[key]
@@ -541,7 +541,7 @@ class _Job:
 
     def add(self, index: int, lo: int, hi: int, keep: int, out: ChunkOutput) -> None:
         """Take chunk ``index`` (episodes [lo, hi)) from its lanes, lane e * C + c (see
-        :func:`chunk_program`); ``out.kept`` holds the chunk's first ``keep`` episodes."""
+        :func:`chunk_program`); ``out.traj`` is None when no episode of the chunk is kept."""
         record: dict[str, np.ndarray] = {"episodes": np.asarray([lo, hi])}
         n = hi - lo
         n_keep = max(0, min(keep, hi) - lo)
@@ -552,7 +552,10 @@ class _Job:
                 Tally(*map(own, out.tally)), own(out.final_z), own(out.final_u), self.cfg.steps, self.cfg.agent.goal_mean
             )
             self.accs[name].add(own(out.steps), summ["finite"])
-            kept_part = Trajectory(*(np.ascontiguousarray(np.moveaxis(f[:, c::n_cond][:, :n_keep], 0, 1)) for f in out.kept))
+            if n_keep:
+                kept_part = Trajectory(*(np.ascontiguousarray(np.moveaxis(f[:, c::n_cond][:, :n_keep], 0, 1)) for f in out.traj))
+            else:
+                kept_part = Trajectory(*(np.zeros((0, self.cfg.steps, self.cfg.n_agents), out.final_z.dtype),) * 7)
             self.parts[name].append(summ)
             self.kept[name].append(kept_part)
             record.update({f"{name}/{k}": v for k, v in summ.items()})
@@ -659,7 +662,7 @@ def _run_jobs(cfgs: list[ExperimentConfig], run_dirs: list, vectorize: bool) -> 
     compile_seconds = 0.0
     t0 = time.perf_counter()
     if first < n_chunks:
-        prog = compile_program(specs, n_dev, len(jobs) if vectorize else 0, params, tol, batch, min(keep, batch))
+        prog = compile_program(specs, n_dev, len(jobs) if vectorize else 0, params, tol, batch)
         prepared = prog.prepare(params)
 
     def launch(index: int):
@@ -672,7 +675,9 @@ def _run_jobs(cfgs: list[ExperimentConfig], run_dirs: list, vectorize: bool) -> 
     pending = launch(first) if first < n_chunks else None
     for index in range(first, n_chunks):
         lo, hi = index * size, min((index + 1) * size, cfg.episodes)
-        out = jax.tree.map(np.asarray, pending)
+        # the full trajectories cross to the host only when the chunk holds kept episodes
+        out = pending._replace(traj=pending.traj if lo < keep else None)
+        out = jax.tree.map(np.asarray, out)
         if index == first:
             compile_seconds = time.perf_counter() - t0  # the first call compiles (or loads the cache)
             progress.start_rate()
