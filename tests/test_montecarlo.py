@@ -72,7 +72,42 @@ def test_chunked_run_equals_one_rollout(reference):
         ps = reference[cond].per_step
         np.testing.assert_allclose(ps["position"]["s1"], z.sum(axis=0), rtol=1e-12)
         np.testing.assert_allclose(ps["control"]["s2"], (u * u).sum(axis=0), rtol=1e-12)
+        # and exactly the sequential sums over episodes, in episode order (the chunk-invariant order)
+        np.testing.assert_array_equal(ps["position"]["s1"], _sequential(z))
+        np.testing.assert_array_equal(ps["control"]["s2"], _sequential(u * u))
+        np.testing.assert_array_equal(s["mean_goal_nll"], _sequential(np.moveaxis(traj.goal_nll, 1, 0)) * (1.0 / STEPS))
         np.testing.assert_array_equal(ps["surprise"]["n"], np.full(STEPS, BASE.episodes))
+
+
+def _sequential(x):
+    """0 + x[0] + x[1] + ... one element after the other (the engine's order)."""
+    acc = np.zeros_like(x[0])
+    for row in x:
+        acc = acc + row
+    return acc
+
+
+def test_summaries_and_step_sums_are_sequential_sums_to_the_bit():
+    """Tallied in the scan and summed on the host, the numbers are the plain sequential
+    sums of the trajectories, diverged episodes included (values kept, excluded from the sums)."""
+    # unstable plant, loud sensor: some of the 45 episodes blow up, some do not (6 finite, seen)
+    plant = dataclasses.replace(BASE.plant, damping=(-1.2, -1.2), dt=0.05, obs_noise_var=1.0)
+    cfg = dataclasses.replace(BASE, steps=60, plant=plant, conditions=("coupled",))
+    r = mc.run(with_mc(cfg, chunk_size=45))["coupled"]  # one chunk: 46 rows summed at once on the host
+    traj = carx_jax.simulate(cfg.with_condition("coupled"))
+    finite = np.array([all(np.isfinite(np.asarray(getattr(traj, f))[e]).all() for f in Trajectory._fields)
+                       for e in range(cfg.episodes)])
+    assert 0 < finite.sum() < cfg.episodes  # both kinds present
+    np.testing.assert_array_equal(r.summaries["finite"], finite)
+    s, z, u = np.asarray(traj.surprise), np.asarray(traj.z), np.asarray(traj.u)
+    per_step = 1.0 / cfg.steps
+    np.testing.assert_array_equal(r.summaries["mean_surprise"], _sequential(np.moveaxis(s, 1, 0)) * per_step)
+    np.testing.assert_array_equal(r.summaries["final_position"], z[:, -1])  # non-finite where diverged
+    np.testing.assert_array_equal(r.summaries["final_control"], u[:, -1])
+    ps = r.per_step
+    np.testing.assert_array_equal(ps["position"]["s1"], _sequential(np.where(finite[:, None, None], z, 0.0)))
+    np.testing.assert_array_equal(ps["control"]["s2"], _sequential(np.where(finite[:, None, None], u * u, 0.0)))
+    np.testing.assert_array_equal(ps["position"]["n"], np.full(cfg.steps, finite.sum()))
 
 
 def test_only_the_first_episodes_keep_trajectories():
