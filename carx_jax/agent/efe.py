@@ -275,6 +275,7 @@ def candidate_indices(coef: Array, lo: Array, hi: Array, n: int) -> Array:
     cell of the root and within 1.5 cells of the grid minimiser, which the +-2
     margin covers with a cell to spare for round-off in the cubic.
     """
+    coef = tuple(coef[k] for k in range(4))  # indexed once (each index is an operation to trace)
     da, db, dc = 3.0 * coef[0], 2.0 * coef[1], coef[2]  # c'(u) = da u^2 + db u + dc
     disc = db * db - 4.0 * da * dc
     sq = jnp.sqrt(jnp.maximum(disc, 0.0))
@@ -289,14 +290,14 @@ def candidate_indices(coef: Array, lo: Array, hi: Array, n: int) -> Array:
     out = [jnp.asarray([0, n - 1], jnp.int32)]
     # The three monotone pieces are handled as separate scalar chains (not a stacked
     # axis of length 3), which XLA fuses into far fewer, denser loops.
-    for a, b in ((lo, c_lo), (c_lo, c_hi), (c_hi, hi)):
+    for a, b in ((jnp.full_like(c_lo, lo), c_lo), (c_lo, c_hi), (c_hi, jnp.full_like(c_hi, hi))):
         f_a = _horner(coef, a)
         bracket = f_a * _horner(coef, b) <= 0.0
         rising = f_a <= 0.0
         for _ in range(iters):
             mid = 0.5 * (a + b)
             go_right = (_horner(coef, mid) <= 0.0) == rising
-            a, b = jnp.where(go_right, mid, a), jnp.where(go_right, b, mid)
+            a, b = jax.lax.select(go_right, mid, a), jax.lax.select(go_right, b, mid)
         centre = jnp.where(bracket, jnp.round((0.5 * (a + b) - lo) / cell), 0.0).astype(jnp.int32)
         out.append(centre + offsets)
     return jnp.clip(jnp.concatenate(out), 0, n - 1)
