@@ -66,6 +66,24 @@ def test_stationary_equals_full_on_random_beliefs(rng, zero_u_block, form, terms
         assert np.any(np.asarray(u_full) < 0)
 
 
+def test_random_states_include_local_maxima_of_j_inside_the_range(rng):
+    """With the variance term on, the stationary search skips the cubic's falling piece
+    (a root there is a local maximum of J). The random states above must include such
+    maxima inside the range, or the equivalence test would not exercise the skip."""
+    n, d, j = 4000, 6, 4
+    beliefs, x0, params = random_states(rng, n, d, j, False)
+
+    def falling_roots(b, x, p):
+        c = efe.stationary_cubic(efe.moments(b, x, j), b, p, form="paper", terms=efe.TERMS)
+        r = jnp.roots(c, strip_zeros=False)
+        slope = (3.0 * c[0] * r.real + 2.0 * c[1]) * r.real + c[2]
+        return jnp.sum((jnp.abs(r.imag) < 1e-9) & (jnp.abs(r.real) < 1.0) & (slope < 0)), c[0]
+
+    count, lead = jax.jit(jax.vmap(falling_roots))(beliefs, x0, params)
+    assert np.all(np.asarray(lead) > 0)  # the premise of the skip
+    assert np.sum(np.asarray(count) > 0) >= 50  # 224 of 4000 seen
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("efe_form,integrator", [("paper", "verlet"), ("legacy", "legacy")])
 def test_stationary_equals_full_on_episodes(efe_form, integrator):

@@ -263,7 +263,7 @@ def grid_value(index: Array, u_min, u_max, n: int, dtype=jnp.float64) -> Array:
     return control_grid(u_min, u_max, n, dtype=dtype)[index]
 
 
-def candidate_indices(coef: Array, lo: Array, hi: Array, n: int) -> Array:
+def candidate_indices(coef: Array, lo: Array, hi: Array, n: int, rising_only: bool = False) -> Array:
     """Grid indices that must hold the grid argmin: the ends, and +-2 cells around each
     real root of the cubic in [lo, hi].
 
@@ -274,6 +274,14 @@ def candidate_indices(coef: Array, lo: Array, hi: Array, n: int) -> Array:
     final bracket is under (n - 1) / n cells wide, so its midpoint is within half a
     cell of the root and within 1.5 cells of the grid minimiser, which the +-2
     margin covers with a cell to spare for round-off in the cubic.
+
+    ``rising_only``: the caller guarantees a positive leading coefficient (the
+    variance term is on: see :func:`stationary_cubic`). The cubic then rises, falls
+    between its critical points and rises again, and a root on the falling piece is
+    a local maximum of J (J' goes from + to -), never next to a grid minimum: only
+    the two rising pieces are searched (12 candidates instead of 17). When the cubic
+    has no critical points the first two pieces are empty and the third is all of
+    [lo, hi].
     """
     coef = tuple(coef[k] for k in range(4))  # indexed once (each index is an operation to trace)
     da, db, dc = 3.0 * coef[0], 2.0 * coef[1], coef[2]  # c'(u) = da u^2 + db u + dc
@@ -290,7 +298,8 @@ def candidate_indices(coef: Array, lo: Array, hi: Array, n: int) -> Array:
     out = [jnp.asarray([0, n - 1], jnp.int32)]
     # The three monotone pieces are handled as separate scalar chains (not a stacked
     # axis of length 3), which XLA fuses into far fewer, denser loops.
-    for a, b in ((jnp.full_like(c_lo, lo), c_lo), (c_lo, c_hi), (c_hi, jnp.full_like(c_hi, hi))):
+    pieces = [(jnp.full_like(c_lo, lo), c_lo), (c_lo, c_hi), (c_hi, jnp.full_like(c_hi, hi))]
+    for a, b in pieces[::2] if rising_only else pieces:
         f_a = _horner(coef, a)
         bracket = f_a * _horner(coef, b) <= 0.0
         rising = f_a <= 0.0
@@ -332,7 +341,10 @@ def act(
         best, index = choose_index(j_minus, j_plus, half + (n - n_upper), n, symmetric)
     elif search == "stationary":
         coef = stationary_cubic(mom, belief, params, form=form, terms=terms)
-        cand = candidate_indices(coef, _concrete(u_min, "u_min"), _concrete(u_max, "u_max"), n)
+        # with the variance term on, the cubic's leading coefficient is > 0 (beta > 0,
+        # alpha > 1, v* > 0 and (Lambda^-1)_jj > 0): only its rising pieces can matter
+        rising_only = "variance" in terms
+        cand = candidate_indices(coef, _concrete(u_min, "u_min"), _concrete(u_max, "u_max"), n, rising_only)
         best, index = choose_candidate(mom, cand, limits, n, belief, params, form, terms, symmetric)
     else:
         raise ValueError(f"agent.grid_search = {search!r}: must be one of full, stationary")
