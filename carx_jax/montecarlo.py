@@ -222,7 +222,8 @@ def chunk_program(specs: tuple[EpisodeSpec, ...], n_devices: int, jobs: int = 0)
     )
 
 
-_COMPILED: dict = {}
+_COMPILED: dict = {}  # the most recent compiled programs, oldest first
+_KEEP_COMPILED = 16
 
 
 def compile_program(
@@ -232,8 +233,11 @@ def compile_program(
 
     ``prepare`` and ``noise`` compile in a background thread while ``run`` is traced:
     tracing is Python on one core, XLA compiles on all of them, so their compilation
-    leaves the critical path. The noise compiles at XLA's optimisation level 1: half
-    the compile time, the same bits, and its run time is negligible.
+    leaves the critical path. On the CPU the noise compiles at XLA's optimisation
+    level 1: half the compile time, the same bits (tested against
+    :func:`carx_jax.episode.episode_noise`), and its run time is negligible. The last
+    few programs are kept, so a process that alternates between configs does not
+    recompile.
     """
     shapes = tuple((a.shape, str(a.dtype)) for a in jax.tree.leaves((params, tol)))
     key = (specs, n_devices, jobs, batch, shapes)
@@ -245,9 +249,12 @@ def compile_program(
             prepare_low = prog.prepare.lower(params)
             prepare = pool.submit(prepare_low.compile)
             noise_low = prog.noise.lower(seed, ids)
-            noise = pool.submit(noise_low.compile, {"xla_backend_optimization_level": 1})
+            quick = {"xla_backend_optimization_level": 1} if jax.default_backend() == "cpu" else None
+            noise = pool.submit(noise_low.compile, quick)
             run = prog.run.lower(params, prepare_low.out_info, noise_low.out_info, tol).compile()
             _COMPILED[key] = ChunkProgram(prepare.result(), noise.result(), run)
+        while len(_COMPILED) > _KEEP_COMPILED:
+            _COMPILED.pop(next(iter(_COMPILED)))
     return _COMPILED[key]
 
 

@@ -110,6 +110,21 @@ def test_summaries_and_step_sums_are_sequential_sums_to_the_bit():
     np.testing.assert_array_equal(ps["position"]["n"], np.full(cfg.steps, finite.sum()))
 
 
+def test_chunk_noise_program_draws_episode_noise_to_the_bit():
+    """The chunk's noise program (compiled on its own, at -O1 on a CPU) gives the same
+    draws as ``episode.episode_noise``, time-major."""
+    from carx_jax import episode
+    import jax.numpy as jnp
+
+    specs = tuple(episode.make_spec(BASE.with_condition(c)) for c in BASE.conditions)
+    params = mc.condition_params(specs, [episode.make_params(BASE.with_condition(c)) for c in BASE.conditions])
+    prog = mc.compile_program(specs, 1, 0, params, jnp.asarray(0.1), 16)
+    ids = np.arange(100, 116)
+    got = np.asarray(prog.noise(jnp.uint32(7), jnp.asarray(ids, jnp.uint32)))
+    want = np.asarray(episode.episode_noise(7, ids, STEPS, 2))
+    np.testing.assert_array_equal(got, np.moveaxis(want, 1, 0))
+
+
 def test_only_the_first_episodes_keep_trajectories():
     r = mc.run(with_mc(BASE, keep_trajectories=3))
     assert r["coupled"].kept.y.shape == (3, STEPS, 2)
