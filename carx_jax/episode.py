@@ -209,19 +209,32 @@ def make_batch(spec: EpisodeSpec, per_episode_features: bool = False) -> Callabl
     ``params.features`` is (episodes, agents, D): each episode its own regressor mask
     (how the conditions of a run share one batch).
     """
-    fns = episode_functions(spec)
-    axes = EpisodeParams(plant=None, agent=None, log_norm=None, features=0 if per_episode_features else None)
-    start = jax.vmap(fns.start, in_axes=(axes, 0))
-    step = jax.vmap(fns.step, in_axes=(axes, None, 0, 0, None))
+    fns = batched_functions(spec, per_episode_features)
 
     def batch(params: EpisodeParams, noise: Array) -> Trajectory:
         prepared = fns.prepare(params)
-        body = lambda carry, xs: step(params, prepared, carry, *xs)  # noqa: E731
+        body = lambda carry, xs: fns.step(params, prepared, carry, *xs)  # noqa: E731
         xs = (jnp.moveaxis(noise[:, 1:], 1, 0), params.log_norm)
-        _, traj = jax.lax.scan(body, start(params, noise[:, 0]), xs)
+        _, traj = jax.lax.scan(body, fns.start(params, noise[:, 0]), xs)
         return jax.tree.map(lambda f: jnp.moveaxis(f, 0, 1), traj)  # (episodes, steps, agents)
 
     return batch
+
+
+def batched_functions(spec: EpisodeSpec, per_episode_features: bool = False) -> EpisodeFunctions:
+    """:func:`episode_functions` with ``start`` and ``step`` vmapped over episodes.
+
+    ``start(params, noise0)`` takes (episodes, agents) noise; ``step`` a carry and
+    noise batched over episodes, with this step's ``log_norm`` shared. The params are
+    shared, except ``features`` with ``per_episode_features`` ((episodes, agents, D)).
+    """
+    fns = episode_functions(spec)
+    axes = EpisodeParams(plant=None, agent=None, log_norm=None, features=0 if per_episode_features else None)
+    return EpisodeFunctions(
+        prepare=fns.prepare,
+        start=jax.vmap(fns.start, in_axes=(axes, 0)),
+        step=jax.vmap(fns.step, in_axes=(axes, None, 0, 0, None)),
+    )
 
 
 # XLA on the CPU compiles very small batches (seen: fewer than 8) into different

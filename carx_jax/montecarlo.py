@@ -38,7 +38,7 @@ import numpy as np
 
 from carx_jax import io
 from carx_jax.config import ExperimentConfig, to_dict
-from carx_jax.episode import BATCH_MULTIPLE, EpisodeParams, EpisodeSpec, episode_functions, make_params, make_spec
+from carx_jax.episode import BATCH_MULTIPLE, EpisodeParams, EpisodeSpec, batched_functions, make_params, make_spec
 from carx_jax.episode import draw_noise_traced, features, layout_spec
 from carx_jax.types import Array, Trajectory
 
@@ -179,10 +179,7 @@ def chunk_program(specs: tuple[EpisodeSpec, ...], n_devices: int, jobs: int = 0)
     values (``mc.vectorize_sweep``), and so do the outputs; the noise is shared.
     """
     spec = shared_spec(specs)
-    fns = episode_functions(spec)
-    axes = EpisodeParams(plant=None, agent=None, log_norm=None, features=0)
-    start = jax.vmap(fns.start, in_axes=(axes, 0))
-    step = jax.vmap(fns.step, in_axes=(axes, None, 0, 0, None))
+    fns = batched_functions(spec, per_episode_features=True)
     tally = jax.vmap(tally_step, in_axes=(0, 0, None, None))
     steps, n_agents, dtype = spec.steps, spec.agent.memory.n_agents, spec.dtype
     n_cond = len(specs)
@@ -197,11 +194,11 @@ def chunk_program(specs: tuple[EpisodeSpec, ...], n_devices: int, jobs: int = 0)
 
         def body(carry, xs):
             episode, acc = carry
-            episode, out = step(params, prepared, episode, *xs)
+            episode, out = fns.step(params, prepared, episode, *xs)
             return (episode, tally(acc, out, goal, settle_tol)), out
 
         acc = jax.vmap(lambda _: tally_start(n_agents, dtype))(lanes[0])
-        (_, acc), traj = jax.lax.scan(body, (start(params, lanes[0]), acc), (lanes[1:], params.log_norm))
+        (_, acc), traj = jax.lax.scan(body, (fns.start(params, lanes[0]), acc), (lanes[1:], params.log_norm))
         fields = jnp.stack([getattr(traj, attr) for attr in STEP_FIELDS.values()], axis=1)  # (steps, F, lanes, agents)
         fields = jnp.where(acc.finite[:, None, None, None], jnp.transpose(fields, (2, 1, 0, 3)), 0.0)
         return ChunkOutput(fields, acc, traj.z[-1], traj.u[-1], traj)
