@@ -120,7 +120,7 @@ def run(cfg: ExperimentConfig, outdir: str | os.PathLike) -> dict[str, Any]:
     The folder is locked for the whole call: a second process on it is refused.
     """
     t0 = time.perf_counter()
-    with io.folder_lock(outdir), montecarlo.terminate_as_interrupt():
+    with io.folder_lock(outdir), io.stop_at_safe_points():
         results = montecarlo.run(cfg, run_dir=outdir)
         return _finish(cfg, pathlib.Path(outdir), results, t0)
 
@@ -131,7 +131,7 @@ def run_sweep(cfgs: list[ExperimentConfig], outdirs: list[str | os.PathLike]) ->
     with contextlib.ExitStack() as stack:
         for d in outdirs:
             stack.enter_context(io.folder_lock(d))
-        stack.enter_context(montecarlo.terminate_as_interrupt())
+        stack.enter_context(io.stop_at_safe_points())
         all_results = montecarlo.run_jobs(cfgs, outdirs)
         return [_finish(c, pathlib.Path(d), r, t0) for c, d, r in zip(cfgs, outdirs, all_results)]
 

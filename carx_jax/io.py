@@ -89,6 +89,64 @@ def deferred_signals(signums=(signal.SIGINT, signal.SIGTERM)):
                 signal.raise_signal(s)
 
 
+class _StopRequest:
+    """Which signal asked a :func:`stop_at_safe_points` block to stop (None: none yet)."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+
+
+_STOPS: list[_StopRequest] = []  # the active stop_at_safe_points blocks, innermost last
+
+_STOPPING = b"carx-jax: stopping after the chunk in progress (signal it again to stop at once)\n"
+
+
+@contextlib.contextmanager
+def stop_at_safe_points(signums=(signal.SIGINT, signal.SIGTERM)):
+    """SIGINT and SIGTERM ask the block to stop; :func:`check_stop` stops it, as KeyboardInterrupt.
+
+    Raising from a signal handler lands wherever the main thread is, C code
+    included, where a KeyboardInterrupt can surface as a SystemError (seen in
+    NumPy's dtype lookup). Here the first signal only records itself (and says so
+    on stderr); the long-running loops call :func:`check_stop` between chunks.
+    A second signal raises at once. A stop asked for after the last check is
+    raised when the block ends. Nested blocks share the outermost one's request.
+    Main thread only (elsewhere Python runs no signal handlers): elsewhere a no-op.
+    """
+    if _STOPS or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    request = _StopRequest()
+
+    def handler(signum, frame):
+        if request.signum is not None:  # asked twice: stop now (and the request is delivered)
+            request.signum = None
+            raise KeyboardInterrupt(f"signal {signum}")
+        request.signum = signum
+        os.write(2, _STOPPING)  # takes no lock, unlike logging (the handler may run inside a log call)
+
+    previous = {s: signal.signal(s, handler) for s in signums}
+    _STOPS.append(request)
+    try:
+        yield
+        check_stop()
+    finally:
+        _STOPS.remove(request)
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def check_stop() -> None:
+    """Raise KeyboardInterrupt if a signal asked the enclosing :func:`stop_at_safe_points` to stop.
+
+    The request is delivered once: a caller that catches the KeyboardInterrupt and goes on
+    is not stopped again by the same signal.
+    """
+    if _STOPS and _STOPS[-1].signum is not None:
+        signum, _STOPS[-1].signum = _STOPS[-1].signum, None  # delivered once
+        raise KeyboardInterrupt(f"signal {signum}")
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)

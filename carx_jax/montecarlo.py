@@ -26,9 +26,7 @@ import logging
 import math
 import os
 import pathlib
-import signal
 import sys
-import threading
 import time
 from typing import Any, NamedTuple
 
@@ -586,33 +584,17 @@ def run_jobs(cfgs: list[ExperimentConfig], run_dirs=None, *, vectorize: bool = T
     and numbers it would get run alone, in its own folder of ``run_dirs``.
 
     Each run folder is locked for the call (a second process is refused, see
-    :func:`carx_jax.io.folder_lock`), and SIGTERM is turned into KeyboardInterrupt
-    while it runs, so a terminated run stops between chunk files like an interrupted one.
+    :func:`carx_jax.io.folder_lock`); SIGINT and SIGTERM stop it between chunks,
+    as KeyboardInterrupt, with every completed chunk file saved
+    (:func:`carx_jax.io.stop_at_safe_points`).
     """
     run_dirs = list(run_dirs) if run_dirs is not None else [None] * len(cfgs)
     with contextlib.ExitStack() as stack:
         for d in run_dirs:
             if d is not None:
                 stack.enter_context(io.folder_lock(d))
-        stack.enter_context(terminate_as_interrupt())
+        stack.enter_context(io.stop_at_safe_points())
         return _run_jobs(cfgs, run_dirs, vectorize)
-
-
-@contextlib.contextmanager
-def terminate_as_interrupt():
-    """Raise KeyboardInterrupt on SIGTERM inside the block (main thread only; else a no-op)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    previous = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def _run_jobs(cfgs: list[ExperimentConfig], run_dirs: list, vectorize: bool) -> list[dict]:
@@ -660,6 +642,7 @@ def _run_jobs(cfgs: list[ExperimentConfig], run_dirs: list, vectorize: bool) -> 
             j.apply(d)
         progress.update(min((first + 1) * size, cfg.episodes) - first * size, f"{label} (loaded)")
         first += 1
+        io.check_stop()
     if first:
         log.info("loaded %d of %d chunks from the run folder", first, n_chunks)
 
@@ -668,6 +651,7 @@ def _run_jobs(cfgs: list[ExperimentConfig], run_dirs: list, vectorize: bool) -> 
     if first < n_chunks:
         prog = compile_program(specs, n_dev, len(jobs) if vectorize else 0, params, tol, batch)
         prepared = prog.prepare(params)
+        io.check_stop()  # a signal during the compilation: stop before the first chunk
 
     def launch(index: int):
         """Start chunk ``index`` (JAX dispatches asynchronously: it runs while we store the previous one)."""
@@ -689,6 +673,7 @@ def _run_jobs(cfgs: list[ExperimentConfig], run_dirs: list, vectorize: bool) -> 
         for k, job in enumerate(jobs):
             job.add(index, lo, hi, keep, jax.tree.map(lambda a, k=k: a[k], out) if vectorize else out)
         progress.update(hi - lo, label)
+        io.check_stop()  # between chunks: every completed chunk is on disk
     seconds = time.perf_counter() - t0
     log.info(
         "%d chunks run in %.2f s (first call, with compilation: %.2f s)", n_chunks - first, seconds, compile_seconds
