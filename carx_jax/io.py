@@ -63,24 +63,39 @@ def atomic_path(path: str | os.PathLike, suffix: str = ""):
             raise
 
 
+SIGNALS = (signal.SIGINT, signal.SIGTERM)  # the ones a run answers by stopping cleanly
+
+
 @contextlib.contextmanager
-def deferred_signals(signums=(signal.SIGINT, signal.SIGTERM)):
+def _handling(signums, handler):
+    """Install ``handler`` for ``signums`` in the block, then put the previous ones back.
+
+    Yields the previous handlers, or None off the main thread (where Python runs no
+    signal handlers and none can be installed): there the block runs unchanged.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield None
+        return
+    previous = {s: signal.signal(s, handler) for s in signums}
+    try:
+        yield previous
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+@contextlib.contextmanager
+def deferred_signals(signums=SIGNALS):
     """Hold SIGINT and SIGTERM back for the block; deliver them (to the previous handlers) after it.
 
     A KeyboardInterrupt raised between two statements of a file write could leave
-    a temporary behind; with this, an interrupted run stops between files. Main
-    thread only (elsewhere Python runs no signal handlers): elsewhere a no-op.
+    a temporary behind; with this, an interrupted run stops between files.
     """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
     caught: list[int] = []
-    previous = {s: signal.signal(s, lambda signum, frame: caught.append(signum)) for s in signums}
     try:
-        yield
+        with _handling(signums, lambda signum, frame: caught.append(signum)) as previous:
+            yield
     finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
         for s in dict.fromkeys(caught):  # each signal once, in arrival order
             handler = previous[s]
             if callable(handler):
@@ -90,19 +105,25 @@ def deferred_signals(signums=(signal.SIGINT, signal.SIGTERM)):
 
 
 class _StopRequest:
-    """Which signal asked a :func:`stop_at_safe_points` block to stop (None: none yet)."""
+    """Which signal asked the :func:`stop_at_safe_points` block to stop (None: none yet)."""
 
     def __init__(self) -> None:
         self.signum: int | None = None
 
+    def handler(self, signum, frame) -> None:
+        if self.signum is not None:  # asked twice: stop now (and the request is delivered)
+            self.signum = None
+            raise KeyboardInterrupt(f"signal {signum}")
+        self.signum = signum
+        os.write(2, _STOPPING)  # takes no lock, unlike logging (the handler may run inside a log call)
 
-_STOPS: list[_StopRequest] = []  # the active stop_at_safe_points blocks, innermost last
 
 _STOPPING = b"carx-jax: stopping after the chunk in progress (signal it again to stop at once)\n"
+_stop: _StopRequest | None = None  # the active stop_at_safe_points block's request
 
 
 @contextlib.contextmanager
-def stop_at_safe_points(signums=(signal.SIGINT, signal.SIGTERM)):
+def stop_at_safe_points(signums=SIGNALS):
     """SIGINT and SIGTERM ask the block to stop; :func:`check_stop` stops it, as KeyboardInterrupt.
 
     Raising from a signal handler lands wherever the main thread is, C code
@@ -110,30 +131,25 @@ def stop_at_safe_points(signums=(signal.SIGINT, signal.SIGTERM)):
     NumPy's dtype lookup). Here the first signal only records itself (and says so
     on stderr); the long-running loops call :func:`check_stop` between chunks.
     A second signal raises at once. A stop asked for after the last check is
-    raised when the block ends. Nested blocks share the outermost one's request.
-    Main thread only (elsewhere Python runs no signal handlers): elsewhere a no-op.
+    raised when the block ends. A nested block is part of the outer one (it
+    neither installs handlers nor raises at its end). Main thread only: elsewhere
+    a no-op.
     """
-    if _STOPS or threading.current_thread() is not threading.main_thread():
+    global _stop
+    if _stop is not None:
         yield
         return
     request = _StopRequest()
-
-    def handler(signum, frame):
-        if request.signum is not None:  # asked twice: stop now (and the request is delivered)
-            request.signum = None
-            raise KeyboardInterrupt(f"signal {signum}")
-        request.signum = signum
-        os.write(2, _STOPPING)  # takes no lock, unlike logging (the handler may run inside a log call)
-
-    previous = {s: signal.signal(s, handler) for s in signums}
-    _STOPS.append(request)
-    try:
-        yield
-        check_stop()
-    finally:
-        _STOPS.remove(request)
-        for s, h in previous.items():
-            signal.signal(s, h)
+    with _handling(signums, request.handler) as previous:
+        if previous is None:  # not the main thread
+            yield
+            return
+        _stop = request
+        try:
+            yield
+            check_stop()
+        finally:
+            _stop = None
 
 
 def check_stop() -> None:
@@ -142,8 +158,8 @@ def check_stop() -> None:
     The request is delivered once: a caller that catches the KeyboardInterrupt and goes on
     is not stopped again by the same signal.
     """
-    if _STOPS and _STOPS[-1].signum is not None:
-        signum, _STOPS[-1].signum = _STOPS[-1].signum, None  # delivered once
+    if _stop is not None and _stop.signum is not None:
+        signum, _stop.signum = _stop.signum, None
         raise KeyboardInterrupt(f"signal {signum}")
 
 

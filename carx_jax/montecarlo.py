@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import contextlib
-import functools
 import json
 import logging
 import math
@@ -156,7 +155,6 @@ class ChunkOutput(NamedTuple):
     traj: Trajectory  # (steps, lanes, agents): the scan's own output, read only for kept episodes
 
 
-@functools.lru_cache(maxsize=32)
 def chunk_program(specs: tuple[EpisodeSpec, ...], n_devices: int, jobs: int = 0) -> ChunkProgram:
     """The jitted functions that run chunks of every condition of ``specs`` on common noise.
 
@@ -256,7 +254,6 @@ def compile_program(
 def clear_compiled() -> None:
     """Forget the compiled chunk programs: the next run compiles (or loads the cache) again."""
     _COMPILED.clear()
-    chunk_program.cache_clear()
 
 
 # --------------------------------------------------------------------------- per-step accumulation (host)
@@ -546,7 +543,6 @@ class _Job:
         :func:`chunk_program`); ``out.traj`` is None when no episode of the chunk is kept."""
         record: dict[str, np.ndarray] = {"episodes": np.asarray([lo, hi])}
         n = hi - lo
-        n_keep = max(0, min(keep, hi) - lo)
         n_cond = len(self.cfg.conditions)
         for c, name in enumerate(self.cfg.conditions):
             own = lambda a, c=c: a[c::n_cond][:n]  # noqa: E731
@@ -554,10 +550,12 @@ class _Job:
                 Tally(*map(own, out.tally)), own(out.final_z), own(out.final_u), self.cfg.steps, self.cfg.agent.goal_mean
             )
             self.accs[name].add(own(out.steps), summ["finite"])
-            if n_keep:
+            if out.traj is not None:
+                n_keep = min(keep, hi) - lo
                 kept_part = Trajectory(*(np.ascontiguousarray(np.moveaxis(f[:, c::n_cond][:, :n_keep], 0, 1)) for f in out.traj))
             else:
-                kept_part = Trajectory(*(np.zeros((0, self.cfg.steps, self.cfg.n_agents), out.final_z.dtype),) * 7)
+                empty = np.zeros((0, self.cfg.steps, self.cfg.n_agents), out.final_z.dtype)
+                kept_part = Trajectory(*(empty,) * len(Trajectory._fields))
             self.parts[name].append(summ)
             self.kept[name].append(kept_part)
             record.update({f"{name}/{k}": v for k, v in summ.items()})

@@ -6,10 +6,12 @@ import os
 import subprocess
 import sys
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import carx_jax
+from carx_jax import episode
 from carx_jax import montecarlo as mc
 from carx_jax.types import Trajectory
 
@@ -113,9 +115,6 @@ def test_summaries_and_step_sums_are_sequential_sums_to_the_bit():
 def test_chunk_noise_program_draws_episode_noise_to_the_bit():
     """The chunk's noise program (compiled on its own, at -O1 on a CPU) gives the same
     draws as ``episode.episode_noise``, time-major."""
-    from carx_jax import episode
-    import jax.numpy as jnp
-
     specs = tuple(episode.make_spec(BASE.with_condition(c)) for c in BASE.conditions)
     params = mc.condition_params(specs, [episode.make_params(BASE.with_condition(c)) for c in BASE.conditions])
     prog = mc.compile_program(specs, 1, 0, params, jnp.asarray(0.1), 16)

@@ -117,29 +117,32 @@ def test_killed_run_leaves_complete_chunks_and_resumes_to_the_same_bytes(tmp_pat
 def test_signals_stop_a_block_only_where_it_checks(capfd):
     """A signal handler that raises lands anywhere, C code included (CI once saw SIGTERM turn
     into a SystemError inside NumPy's dtype lookup); the first signal must only be recorded."""
-    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    with io.stop_at_safe_points():
-        io.check_stop()  # nothing asked yet: no-op
-        with io.stop_at_safe_points():  # nested blocks share one request
-            os.kill(os.getpid(), signal.SIGTERM)
-            for _ in range(1000):  # the handler runs here; the conversion that once failed goes on
-                jnp.asarray(np.arange(3), jnp.uint32)
+    try:
+        before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+        with io.stop_at_safe_points():
+            io.check_stop()  # nothing asked yet: no-op
+            with io.stop_at_safe_points():  # a nested block is part of the outer one: its end raises nothing
+                os.kill(os.getpid(), signal.SIGTERM)  # the handler runs as soon as this returns
+                for _ in range(1000):  # and the conversion that once failed goes on undisturbed
+                    jnp.asarray(np.arange(3), jnp.uint32)
             with pytest.raises(KeyboardInterrupt, match="signal 15"):
                 io.check_stop()
-        io.check_stop()  # delivered once
-        os.kill(os.getpid(), signal.SIGINT)
-        time.sleep(0.01)
-        with pytest.raises(KeyboardInterrupt, match="signal 2"):  # asked twice: at once
+            io.check_stop()  # delivered once
             os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(5)
-    assert "stopping after the chunk in progress" in capfd.readouterr().err
-    assert {s: signal.getsignal(s) for s in before} == before, "the previous handlers are back"
-
-    with pytest.raises(KeyboardInterrupt, match="signal 15"):  # asked after the last check: at the end
-        with io.stop_at_safe_points():
-            os.kill(os.getpid(), signal.SIGTERM)
             time.sleep(0.01)
-    io.check_stop()  # outside any block: no-op
+            with pytest.raises(KeyboardInterrupt, match="signal 2"):  # asked twice: at once
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(5)
+        assert "stopping after the chunk in progress" in capfd.readouterr().err
+        assert {s: signal.getsignal(s) for s in before} == before, "the previous handlers are back"
+
+        with pytest.raises(KeyboardInterrupt, match="signal 15"):  # asked after the last check: at the end
+            with io.stop_at_safe_points():
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(0.01)
+        io.check_stop()  # outside any block: no-op
+    except KeyboardInterrupt as err:  # a failure of this test, not an interrupt of the whole session
+        pytest.fail(f"a signal raised where no check was: {err!r}")
 
 
 def test_a_second_process_on_a_busy_folder_is_refused(tmp_path, cache, reference):
