@@ -1,0 +1,417 @@
+"""The typed result of a run: :class:`Summary` and its parts, to and from JSON.
+
+``summary.json`` is ``Summary.to_json()`` written with sorted keys; every reader
+(``summary.md``, the figures, ``carx-jax-report``, :func:`carx_jax.load_run`)
+goes through :meth:`Summary.from_json`, which checks the file once and says
+what is wrong with it. The layout (see ``docs/results.md``)::
+
+    {"config": {...},                         # the entries that decide the numbers
+     "reference": "coupled",                  # paired against every other condition
+     "condition_order": ["coupled", ...],     # the order of the config's conditions
+     "conditions": {NAME: {"controller": "arx_efe", "episodes": E, "diverged": D,
+                           "agents": [{"agent": 0, METRIC: MeanCI, ..., "settled": ShareCI,
+                                       "settle_step_median": x | null}, ...],
+                           "per_step": {FIELD: {"mean", "ci95_lo", "ci95_hi"}}}},
+     "paired": [{"first": REFERENCE, "second": NAME, "episodes": n,
+                 "agents": [{"agent": 0, METRIC: PairedStat, ...}, ...]}, ...]}
+
+A metric a condition does not record (the surprise of a controller without a
+model, say) is absent from its agent rows, and from the paired rows of every
+pair it is in; undefined numbers (a CI of fewer than two episodes) are ``null``,
+never NaN. In the typed objects ``None`` stays ``None`` for scalars, and per-step
+curves are float arrays with NaN where the JSON holds ``null``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import pathlib
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+#: Bump when the layout changes in a way old readers cannot take.
+FORMAT = 2
+
+
+class SummaryError(ValueError):
+    """A summary (summary.json) does not have the documented layout; the message says where."""
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def _number(x: Any, where: str, *, optional: bool = True) -> float | None:
+    if x is None and optional:
+        return None
+    if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+        raise SummaryError(f"{where} must be a finite number{' or null' if optional else ''}, got {x!r:.60}")
+    return float(x)
+
+
+def _count(x: Any, where: str) -> int:
+    if isinstance(x, bool) or not isinstance(x, int) or x < 0:
+        raise SummaryError(f"{where} must be a non-negative integer, got {x!r:.60}")
+    return int(x)
+
+
+def _mapping(x: Any, where: str) -> Mapping[str, Any]:
+    if not isinstance(x, Mapping):
+        raise SummaryError(f"{where} must be a mapping, got {type(x).__name__}")
+    return x
+
+
+def _list(x: Any, where: str) -> list:
+    if not isinstance(x, (list, tuple)):
+        raise SummaryError(f"{where} must be a list, got {type(x).__name__}")
+    return list(x)
+
+
+def _pair(x: Any, where: str) -> tuple[float | None, float | None]:
+    items = _list(x, where)
+    if len(items) != 2:
+        raise SummaryError(f"{where} must be [lo, hi], got {x!r:.60}")
+    return _number(items[0], f"{where}[0]"), _number(items[1], f"{where}[1]")
+
+
+def _json_number(x: float | None) -> float | None:
+    return None if x is None else float(x)
+
+
+# --------------------------------------------------------------------------- statistics
+
+
+@dataclasses.dataclass(frozen=True)
+class MeanCI:
+    """A mean over episodes with its normal-theory 95% CI (``se``/``ci95`` None for n < 2)."""
+
+    mean: float | None
+    se: float | None
+    ci95: tuple[float | None, float | None]
+    n: int
+
+    def to_json(self) -> dict[str, Any]:
+        return {"mean": _json_number(self.mean), "se": _json_number(self.se),
+                "ci95": [_json_number(v) for v in self.ci95], "n": self.n}
+
+    @classmethod
+    def from_json(cls, d: Any, where: str = "mean") -> MeanCI:
+        d = _mapping(d, where)
+        return cls(_number(d.get("mean"), f"{where}.mean"), _number(d.get("se"), f"{where}.se"),
+                   _pair(d.get("ci95", [None, None]), f"{where}.ci95"), _count(d.get("n"), f"{where}.n"))
+
+
+@dataclasses.dataclass(frozen=True)
+class ShareCI:
+    """A share of episodes with its Wilson 95% CI (``share`` None when n = 0)."""
+
+    share: float | None
+    ci95: tuple[float | None, float | None]
+    n: int
+
+    def to_json(self) -> dict[str, Any]:
+        return {"share": _json_number(self.share), "ci95": [_json_number(v) for v in self.ci95], "n": self.n}
+
+    @classmethod
+    def from_json(cls, d: Any, where: str = "share") -> ShareCI:
+        d = _mapping(d, where)
+        return cls(_number(d.get("share"), f"{where}.share"), _pair(d.get("ci95", [None, None]), f"{where}.ci95"),
+                   _count(d.get("n"), f"{where}.n"))
+
+
+@dataclasses.dataclass(frozen=True)
+class PairedStat:
+    """One metric compared on the same episodes: ``diff = second - first`` (lower is better,
+    so diff > 0 means the first condition did better in that episode)."""
+
+    diff: MeanCI
+    share_first_better: float | None
+    share_first_better_ci95: tuple[float | None, float | None]
+    sign_test_p: float | None
+    wilcoxon_p: float | None
+    n: int
+
+    def to_json(self) -> dict[str, Any]:
+        return {"diff": self.diff.to_json(), "share_first_better": _json_number(self.share_first_better),
+                "share_first_better_ci95": [_json_number(v) for v in self.share_first_better_ci95],
+                "sign_test_p": _json_number(self.sign_test_p), "wilcoxon_p": _json_number(self.wilcoxon_p),
+                "n": self.n}
+
+    @classmethod
+    def from_json(cls, d: Any, where: str = "paired") -> PairedStat:
+        d = _mapping(d, where)
+        return cls(MeanCI.from_json(d.get("diff"), f"{where}.diff"),
+                   _number(d.get("share_first_better"), f"{where}.share_first_better"),
+                   _pair(d.get("share_first_better_ci95", [None, None]), f"{where}.share_first_better_ci95"),
+                   _number(d.get("sign_test_p"), f"{where}.sign_test_p"),
+                   _number(d.get("wilcoxon_p"), f"{where}.wilcoxon_p"), _count(d.get("n"), f"{where}.n"))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Curve:
+    """A per-step mean with its 95% band, each (steps, width) float64, NaN where undefined."""
+
+    mean: np.ndarray
+    ci95_lo: np.ndarray
+    ci95_hi: np.ndarray
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Curve):
+            return NotImplemented
+        return all(np.array_equal(getattr(self, k), getattr(other, k), equal_nan=True) for k in _CURVE_KEYS)
+
+    @property
+    def steps(self) -> int:
+        return int(self.mean.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.mean.shape[1])
+
+    def to_json(self) -> dict[str, list]:
+        return {k: _nested_or_none(getattr(self, k)) for k in _CURVE_KEYS}
+
+    @classmethod
+    def from_json(cls, d: Any, where: str = "curve") -> Curve:
+        d = _mapping(d, where)
+        arrays = [_curve_array(d.get(k), f"{where}.{k}") for k in _CURVE_KEYS]
+        shapes = {a.shape for a in arrays}
+        if len(shapes) != 1:
+            raise SummaryError(f"{where}: mean, ci95_lo and ci95_hi differ in shape ({sorted(shapes)})")
+        return cls(*arrays)
+
+
+_CURVE_KEYS = ("mean", "ci95_lo", "ci95_hi")
+
+
+def _nested_or_none(a: np.ndarray) -> list:
+    return [[None if not math.isfinite(v) else float(v) for v in row] for row in np.asarray(a).tolist()]
+
+
+def _curve_array(x: Any, where: str) -> np.ndarray:
+    rows = _list(x, where)
+    widths = {len(r) for r in rows if isinstance(r, (list, tuple))}
+    if any(not isinstance(r, (list, tuple)) for r in rows) or len(widths) > 1:
+        raise SummaryError(f"{where} must be a (steps, width) nested list of numbers or null")
+    out = np.full((len(rows), widths.pop() if widths else 0), np.nan)
+    for k, row in enumerate(rows):
+        for j, v in enumerate(row):
+            out[k, j] = np.nan if v is None else _number(v, f"{where}[{k}][{j}]", optional=False)
+    return out
+
+
+# --------------------------------------------------------------------------- rows
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentSummary:
+    """One agent (output) of a condition: its per-episode metrics, and settling."""
+
+    agent: int
+    metrics: Mapping[str, MeanCI]  # metric name -> MeanCI, in a fixed order; absent: not recorded
+    settled: ShareCI | None = None
+    settle_step_median: float | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"agent": self.agent, **{k: v.to_json() for k, v in self.metrics.items()}}
+        if self.settled is not None:
+            out["settled"] = self.settled.to_json()
+            out["settle_step_median"] = _json_number(self.settle_step_median)
+        return out
+
+    @classmethod
+    def from_json(cls, d: Any, where: str = "agent") -> AgentSummary:
+        d = _mapping(d, where)
+        metrics = {k: MeanCI.from_json(v, f"{where}.{k}") for k, v in d.items()
+                   if k not in ("agent", "settled", "settle_step_median")}
+        settled = ShareCI.from_json(d["settled"], f"{where}.settled") if "settled" in d else None
+        return cls(_count(d.get("agent"), f"{where}.agent"), metrics, settled,
+                   _number(d.get("settle_step_median"), f"{where}.settle_step_median"))
+
+
+@dataclasses.dataclass(frozen=True)
+class PairedAgent:
+    agent: int
+    metrics: Mapping[str, PairedStat]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"agent": self.agent, **{k: v.to_json() for k, v in self.metrics.items()}}
+
+    @classmethod
+    def from_json(cls, d: Any, where: str = "agent") -> PairedAgent:
+        d = _mapping(d, where)
+        return cls(_count(d.get("agent"), f"{where}.agent"),
+                   {k: PairedStat.from_json(v, f"{where}.{k}") for k, v in d.items() if k != "agent"})
+
+
+@dataclasses.dataclass(frozen=True)
+class PairedSummary:
+    """``second`` against ``first`` (the reference) on the episodes finite in both."""
+
+    first: str
+    second: str
+    episodes: int
+    agents: tuple[PairedAgent, ...]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"first": self.first, "second": self.second, "episodes": self.episodes,
+                "agents": [a.to_json() for a in self.agents]}
+
+    @classmethod
+    def from_json(cls, d: Any, where: str = "paired") -> PairedSummary:
+        d = _mapping(d, where)
+        names = [d.get("first"), d.get("second")]
+        if not all(isinstance(n, str) and n for n in names):
+            raise SummaryError(f"{where}: first and second must name conditions, got {names!r}")
+        agents = _list(d.get("agents"), f"{where}.agents")
+        return cls(names[0], names[1], _count(d.get("episodes"), f"{where}.episodes"),
+                   tuple(PairedAgent.from_json(a, f"{where}.agents[{i}]") for i, a in enumerate(agents)))
+
+
+@dataclasses.dataclass(frozen=True)
+class ConditionSummary:
+    """Every statistic of one condition."""
+
+    controller: str
+    episodes: int
+    diverged: int
+    agents: tuple[AgentSummary, ...]
+    per_step: Mapping[str, Curve]
+
+    @property
+    def metrics(self) -> tuple[str, ...]:
+        """The per-episode metrics this condition has (any agent), in row order."""
+        names: dict[str, None] = {}
+        for a in self.agents:
+            names.update(dict.fromkeys(a.metrics))
+        return tuple(names)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"controller": self.controller, "episodes": self.episodes, "diverged": self.diverged,
+                "agents": [a.to_json() for a in self.agents],
+                "per_step": {k: c.to_json() for k, c in self.per_step.items()}}
+
+    @classmethod
+    def from_json(cls, d: Any, where: str = "condition") -> ConditionSummary:
+        d = _mapping(d, where)
+        controller = d.get("controller", "arx_efe")  # format 1 files had only the ARX-EFE agents
+        if not isinstance(controller, str):
+            raise SummaryError(f"{where}.controller must be a string, got {controller!r:.60}")
+        episodes, diverged = _count(d.get("episodes"), f"{where}.episodes"), _count(d.get("diverged"),
+                                                                                   f"{where}.diverged")
+        if diverged > episodes:
+            raise SummaryError(f"{where}: diverged ({diverged}) exceeds episodes ({episodes})")
+        agents = _list(d.get("agents"), f"{where}.agents")
+        per_step = _mapping(d.get("per_step", {}), f"{where}.per_step")
+        return cls(controller, episodes, diverged,
+                   tuple(AgentSummary.from_json(a, f"{where}.agents[{i}]") for i, a in enumerate(agents)),
+                   {str(k): Curve.from_json(v, f"{where}.per_step.{k}") for k, v in per_step.items()})
+
+
+# --------------------------------------------------------------------------- the whole
+
+
+@dataclasses.dataclass(frozen=True)
+class Summary:
+    """Everything summary.json holds; conditions in the run's order."""
+
+    config: Mapping[str, Any]
+    conditions: Mapping[str, ConditionSummary]
+    reference: str | None = None
+    paired: tuple[PairedSummary, ...] = ()
+
+    def __post_init__(self):
+        names = list(self.conditions)
+        if self.reference is not None and self.reference not in self.conditions:
+            raise SummaryError(f"reference {self.reference!r} is not a condition ({', '.join(names)})")
+        for p in self.paired:
+            for n in (p.first, p.second):
+                if n not in self.conditions:
+                    raise SummaryError(f"paired names {n!r}, which is not a condition ({', '.join(names)})")
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(self.conditions)
+
+    @property
+    def n_agents(self) -> int:
+        counts = {len(c.agents) for c in self.conditions.values()}
+        if len(counts) != 1:
+            raise SummaryError(f"conditions have different numbers of agents: {sorted(counts)}")
+        return counts.pop()
+
+    def pair(self, second: str) -> PairedSummary | None:
+        """The comparison of ``second`` with the reference, or None."""
+        return next((p for p in self.paired if p.second == second), None)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"format": FORMAT, "config": dict(self.config), "reference": self.reference,
+                "condition_order": list(self.conditions),
+                "conditions": {k: c.to_json() for k, c in self.conditions.items()},
+                "paired": [p.to_json() for p in self.paired]}
+
+    @classmethod
+    def from_json(cls, d: Any) -> Summary:
+        d = _mapping(d, "summary")
+        conditions = _mapping(d.get("conditions"), "summary.conditions")
+        if not conditions:
+            raise SummaryError("summary.conditions is empty")
+        order = d.get("condition_order", list(conditions))
+        if sorted(map(str, _list(order, "summary.condition_order"))) != sorted(map(str, conditions)):
+            raise SummaryError(f"summary.condition_order {order!r} does not list the conditions {list(conditions)}")
+        parsed = {str(k): ConditionSummary.from_json(conditions[k], f"summary.conditions.{k}") for k in order}
+        paired = d.get("paired", [])
+        if isinstance(paired, Mapping):  # format 1: one pair as a mapping
+            paired = [paired]
+        pairs = tuple(PairedSummary.from_json(p, f"summary.paired[{i}]")
+                      for i, p in enumerate(_list(paired, "summary.paired")))
+        reference = d.get("reference", pairs[0].first if pairs else None)
+        return cls(dict(_mapping(d.get("config", {}), "summary.config")), parsed, reference, pairs)
+
+    def dumps(self) -> str:
+        """The JSON text summary.json holds (sorted keys, NaN refused, a trailing newline)."""
+        return json.dumps(self.to_json(), indent=2, sort_keys=True, allow_nan=False) + "\n"
+
+    def save(self, path: str | os.PathLike) -> pathlib.Path:
+        from carx_jax import io
+
+        return io.write_json(path, self.to_json())
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> Summary:
+        """Read a summary.json; :class:`SummaryError` names the file and what is wrong."""
+        path = pathlib.Path(path)
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as err:
+            raise SummaryError(f"{path}: cannot read ({type(err).__name__}: {err})") from None
+        try:
+            return cls.from_json(data)
+        except SummaryError as err:
+            raise SummaryError(f"{path}: {err}") from None
+
+
+def metric_order(names: Sequence[str], preferred: Sequence[str]) -> list[str]:
+    """``names`` with the ``preferred`` ones first, in that order, then the rest as given."""
+    first = [n for n in preferred if n in names]
+    return first + [n for n in names if n not in first]
+
+
+__all__ = [
+    "AgentSummary",
+    "ConditionSummary",
+    "Curve",
+    "FORMAT",
+    "MeanCI",
+    "PairedAgent",
+    "PairedStat",
+    "PairedSummary",
+    "ShareCI",
+    "Summary",
+    "SummaryError",
+    "metric_order",
+]
