@@ -13,7 +13,9 @@ what is wrong with it. The layout (see ``docs/results.md``)::
                                        "settle_step_median": x | null}, ...],
                            "per_step": {FIELD: {"mean", "ci95_lo", "ci95_hi"}}}},
      "paired": [{"first": REFERENCE, "second": NAME, "episodes": n,
-                 "agents": [{"agent": 0, METRIC: PairedStat, ...}, ...]}, ...]}
+                 "agents": [{"agent": 0, METRIC: PairedStat, ...}, ...]}, ...],
+     "task": {"outputs": [...], "inputs": [...], "drives": [...], "u_min": [...], "u_max": [...],
+              "step_seconds": s, "goal_mean": [...], "goal_var": [...]}}
 
 A metric a condition does not record (the surprise of a controller without a
 model, say) is absent from its agent rows, and from the paired rows of every
@@ -312,6 +314,69 @@ class ConditionSummary:
                    {str(k): Curve.from_json(v, f"{where}.per_step.{k}") for k, v in per_step.items()})
 
 
+# --------------------------------------------------------------------------- the task
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """What every condition of a run shares: the plant's signals, its limits and the goal.
+
+    ``drives[i]`` is the input agent i (output i) acts on, or None for a passive agent;
+    the control metrics of agent i (``final_control``, ``control_effort``) and its
+    control panels use that input. ``u_min``/``u_max`` are per input.
+    """
+
+    outputs: tuple[str, ...]
+    inputs: tuple[str, ...]
+    drives: tuple[int | None, ...]
+    u_min: tuple[float, ...]
+    u_max: tuple[float, ...]
+    step_seconds: float
+    goal_mean: tuple[float, ...]
+    goal_var: tuple[float, ...]
+
+    def __post_init__(self):
+        n, m = len(self.outputs), len(self.inputs)
+        for name in ("drives", "goal_mean", "goal_var"):
+            if len(getattr(self, name)) != n:
+                raise SummaryError(f"task.{name} must have one entry per output ({n}), got {getattr(self, name)!r}")
+        for name in ("u_min", "u_max"):
+            if len(getattr(self, name)) != m:
+                raise SummaryError(f"task.{name} must have one entry per input ({m}), got {getattr(self, name)!r}")
+        for i, d in enumerate(self.drives):
+            if d is not None and not 0 <= d < m:
+                raise SummaryError(f"task.drives[{i}] = {d!r}: must be an input index below {m}, or null")
+
+    def to_json(self) -> dict[str, Any]:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_json(cls, d: Any, where: str = "task") -> Task:
+        d = _mapping(d, where)
+
+        def names(key):
+            items = _list(d.get(key), f"{where}.{key}")
+            if not all(isinstance(x, str) for x in items):
+                raise SummaryError(f"{where}.{key} must be a list of names")
+            return tuple(items)
+
+        def numbers(key):
+            return tuple(_number(v, f"{where}.{key}[{i}]", optional=False)
+                         for i, v in enumerate(_list(d.get(key), f"{where}.{key}")))
+
+        drives = tuple(None if v is None else _count(v, f"{where}.drives[{i}]")
+                       for i, v in enumerate(_list(d.get("drives"), f"{where}.drives")))
+        return cls(names("outputs"), names("inputs"), drives, numbers("u_min"), numbers("u_max"),
+                   _number(d.get("step_seconds"), f"{where}.step_seconds", optional=False),
+                   numbers("goal_mean"), numbers("goal_var"))
+
+    @classmethod
+    def default(cls, n: int, step_seconds: float = 1.0) -> Task:
+        """Agent i drives input i, limits [-1, 1], goal N(0, 1): for summaries that carry no task."""
+        return cls(tuple(f"output {i + 1}" for i in range(n)), tuple(f"input {i + 1}" for i in range(n)),
+                   tuple(range(n)), (-1.0,) * n, (1.0,) * n, step_seconds, (0.0,) * n, (1.0,) * n)
+
+
 # --------------------------------------------------------------------------- the whole
 
 
@@ -323,6 +388,7 @@ class Summary:
     conditions: Mapping[str, ConditionSummary]
     reference: str | None = None
     paired: tuple[PairedSummary, ...] = ()
+    task: Task | None = None  # None in format-1 files
 
     def __post_init__(self):
         names = list(self.conditions)
@@ -352,7 +418,8 @@ class Summary:
         return {"format": FORMAT, "config": dict(self.config), "reference": self.reference,
                 "condition_order": list(self.conditions),
                 "conditions": {k: c.to_json() for k, c in self.conditions.items()},
-                "paired": [p.to_json() for p in self.paired]}
+                "paired": [p.to_json() for p in self.paired],
+                "task": None if self.task is None else self.task.to_json()}
 
     @classmethod
     def from_json(cls, d: Any) -> Summary:
@@ -370,7 +437,8 @@ class Summary:
         pairs = tuple(PairedSummary.from_json(p, f"summary.paired[{i}]")
                       for i, p in enumerate(_list(paired, "summary.paired")))
         reference = d.get("reference", pairs[0].first if pairs else None)
-        return cls(dict(_mapping(d.get("config", {}), "summary.config")), parsed, reference, pairs)
+        task = None if d.get("task") is None else Task.from_json(d["task"], "summary.task")
+        return cls(dict(_mapping(d.get("config", {}), "summary.config")), parsed, reference, pairs, task)
 
     def dumps(self) -> str:
         """The JSON text summary.json holds (sorted keys, NaN refused, a trailing newline)."""
@@ -413,5 +481,6 @@ __all__ = [
     "ShareCI",
     "Summary",
     "SummaryError",
+    "Task",
     "metric_order",
 ]
