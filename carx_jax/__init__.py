@@ -2,9 +2,10 @@
 
 Public API::
 
-    cfg = carx_jax.load_config(["agent.coupled=false", "episodes=100"])
-    traj = carx_jax.simulate(cfg)          # Trajectory of (episodes, steps, agents) arrays
+    cfg = carx_jax.load_config(["conditions=[coupled,uncoupled,zero]", "episodes=100"])
+    traj = carx_jax.simulate(cfg)          # the paper agent's Trajectory, (episodes, steps, agents) arrays
     traj = carx_jax.rollout(cfg, noise)    # the same on given standard-normal noise
+    run = carx_jax.load_run("outputs/...") # a run folder's typed summary and per-episode arrays
 
 Importing the package enables float64 in JAX (``jax_enable_x64``) before any array
 exists; ``dtype: float32`` in a config still runs the engine in single precision.
@@ -14,31 +15,41 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
+from carx_jax.checks import ConfigError  # noqa: E402
+from carx_jax.compose import load_config  # noqa: E402
+from carx_jax.conditions import ConditionConfig  # noqa: E402
 from carx_jax.config import (  # noqa: E402
     AgentConfig,
-    ConfigError,
     EFETerms,
     ExperimentConfig,
     OutputConfig,
     PlantConfig,
-    load_config,
 )
-from carx_jax.episode import episode_noise, make_episode, rollout, simulate  # noqa: E402
+from carx_jax.controllers import Context, Controller  # noqa: E402
+from carx_jax.episode import episode_noise, rollout, rollout_condition, simulate  # noqa: E402
+from carx_jax.plants import Plant, Signals  # noqa: E402
+from carx_jax.summary import Summary  # noqa: E402
 from carx_jax.types import Trajectory  # noqa: E402
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 
 __all__ = [
     "AgentConfig",
+    "ConditionConfig",
     "ConfigError",
+    "Context",
+    "Controller",
     "EFETerms",
     "ExperimentConfig",
     "OutputConfig",
+    "Plant",
     "PlantConfig",
+    "Signals",
+    "Summary",
     "Trajectory",
     "episode_noise",
     "load_config",
-    "make_episode",
     "rollout",
+    "rollout_condition",
     "simulate",
 ]

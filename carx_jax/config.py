@@ -1,204 +1,37 @@
-"""Experiment configuration as frozen dataclasses of plain values.
+"""Experiment configuration as frozen dataclasses of plain values: the one source of the defaults.
 
-The YAML files under ``configs/`` (shipped as ``carx_jax.configs``) and these
-dataclasses hold the same defaults: ``ExperimentConfig()`` is the paper's
-experiment without touching Hydra, and :func:`load_config` composes the YAML
-through Hydra's compose API exactly as the CLI does.
+``ExperimentConfig()`` is the paper's experiment without touching Hydra;
+:func:`carx_jax.compose.load_config` composes the same defaults (registered with
+Hydra's ConfigStore from these dataclasses) with presets and overrides, exactly
+as the CLI does. The plant section is the config dataclass of the plant named by
+``plant.name`` (each plant module holds its own); the ``agent`` section holds
+the ARX-EFE agents' settings and the task's goal prior, which scores every
+condition.
 
 Every value is checked when a dataclass is built (also through
-``dataclasses.replace``); a bad value raises :class:`ConfigError` naming the
-field, the value and what is allowed, before anything is compiled.
+``dataclasses.replace``), and :func:`check` checks what needs the plant and the
+controllers together (lengths per output, per input...): a bad value raises
+:class:`ConfigError` naming the field, the value and what is allowed, before
+anything is compiled.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-INTEGRATORS = ("verlet", "exact", "legacy")
-EFE_FORMS = ("paper", "legacy")
-GRID_SEARCHES = ("full", "stationary")
-PLANTS = ("msd_chain",)
+from carx_jax import checks, conditions, controllers, plants
+from carx_jax.checks import UINT32_MAX, ConfigError
+from carx_jax.conditions import ConditionConfig
+from carx_jax.controllers.arx_efe import AgentConfig, EFETerms
+from carx_jax.plants.msd import MSDConfig
+
+PlantConfig = MSDConfig  # the default plant's section (kept under its old name)
 DTYPES = ("float64", "float32")
-CONDITIONS = ("coupled", "uncoupled")
 FIGURE_FORMATS = ("png", "pdf", "svg")
-
-
-class ConfigError(ValueError):
-    """A configuration value is invalid. The message names field, value and what is allowed."""
-
-    def __init__(self, field_name: str, value: Any, allowed: str):
-        self.field = field_name
-        self.value = value
-        self.allowed = allowed
-        super().__init__(f"{field_name} = {value!r}: {allowed}")
-
-
-# --------------------------------------------------------------------------- checks
-
-
-def _finite(name: str, v: float) -> None:
-    if not math.isfinite(v):
-        raise ConfigError(name, v, "must be a finite number")
-
-
-def _positive(name: str, v: float) -> None:
-    _finite(name, v)
-    if not v > 0:
-        raise ConfigError(name, v, "must be > 0")
-
-
-def _nonneg(name: str, v: float) -> None:
-    _finite(name, v)
-    if not v >= 0:
-        raise ConfigError(name, v, "must be >= 0")
-
-
-def _int_at_least(name: str, v: int, lo: int) -> None:
-    if v < lo:
-        raise ConfigError(name, v, f"must be an integer >= {lo}")
-
-
-def _int_between(name: str, v: int, lo: int, hi: int) -> None:
-    if not lo <= v <= hi:
-        raise ConfigError(name, v, f"must be an integer >= {lo} and <= {hi}")
-
-
-#: Seeds and episode ids are uint32 on the device (``fold_in(key(seed), id)``).
-UINT32_MAX = 2**32 - 1
-
-
-def _choice(name: str, v: str, allowed: Sequence[str]) -> None:
-    if v not in allowed:
-        raise ConfigError(name, v, f"must be one of {', '.join(allowed)}")
-
-
-def _each(name: str, values: Sequence[float], check) -> None:
-    if len(values) == 0:
-        raise ConfigError(name, list(values), "must be a non-empty list")
-    for i, v in enumerate(values):
-        check(f"{name}[{i}]", v)
-
-
-# --------------------------------------------------------------------------- sections
-
-
-@dataclass(frozen=True)
-class PlantConfig:
-    """The plant: a chain of masses, springs and dampers (paper eq. of motion).
-
-    Mass i hangs from mass i-1 (mass 0 is the wall) through spring ``stiffness[i]``
-    and damper ``damping[i]``; agent i pushes mass i and reads its position.
-    """
-
-    name: str = "msd_chain"
-    integrator: str = "verlet"
-    mass: tuple[float, ...] = (1.0, 1.0)
-    damping: tuple[float, ...] = (0.1, 0.1)
-    stiffness: tuple[float, ...] = (1.0, 1.0)
-    init_position: tuple[float, ...] = (0.0, 0.0)
-    init_velocity: tuple[float, ...] = (0.0, 0.0)
-    dt: float = 0.01
-    substeps: int = 120
-    u_min: float = -1.0
-    u_max: float = 1.0
-    obs_noise_var: float = 1e-5
-
-    def __post_init__(self):
-        _choice("plant.name", self.name, PLANTS)
-        _choice("plant.integrator", self.integrator, INTEGRATORS)
-        _each("plant.mass", self.mass, _positive)
-        n = len(self.mass)
-        for key in ("damping", "stiffness", "init_position", "init_velocity"):
-            values = getattr(self, key)
-            if len(values) != n:
-                raise ConfigError(
-                    f"plant.{key}", list(values), f"must have one entry per mass ({n}, like plant.mass)"
-                )
-        _each("plant.damping", self.damping, _finite)
-        _each("plant.stiffness", self.stiffness, _finite)
-        _each("plant.init_position", self.init_position, _finite)
-        _each("plant.init_velocity", self.init_velocity, _finite)
-        _positive("plant.dt", self.dt)
-        _int_at_least("plant.substeps", self.substeps, 1)
-        _finite("plant.u_min", self.u_min)
-        _finite("plant.u_max", self.u_max)
-        if not self.u_min < self.u_max:
-            raise ConfigError("plant.u_min", self.u_min, f"must be < plant.u_max ({self.u_max})")
-        _nonneg("plant.obs_noise_var", self.obs_noise_var)
-
-    @property
-    def n_masses(self) -> int:
-        return len(self.mass)
-
-    @property
-    def step_seconds(self) -> float:
-        """Simulated time of one agent step (dt * substeps)."""
-        return self.dt * self.substeps
-
-
-@dataclass(frozen=True)
-class EFETerms:
-    """Which terms of the expected free energy (paper's final EFE equation) are on."""
-
-    goal: bool = True
-    variance: bool = True
-    info_gain: bool = True
-    control_prior: bool = True
-
-    def names(self) -> tuple[str, ...]:
-        return tuple(f.name for f in dataclasses.fields(self) if getattr(self, f.name))
-
-
-@dataclass(frozen=True)
-class AgentConfig:
-    """ARX-EFE agents (one per mass); ``coupled=True`` is CARX-EFE."""
-
-    coupled: bool = True
-    efe_form: str = "paper"
-    memory_y: int = 2
-    memory_u: int = 2
-    memory_other_y: int = 2
-    alpha0: float = 2.0
-    beta0: float = 3.0
-    lambda0: float = 1.0
-    eta: float = 1e-3
-    goal_mean: tuple[float, ...] = (1.0, 2.0)
-    goal_var: tuple[float, ...] = (1.0, 1.0)
-    n_grid: int = 999
-    grid_search: str = "stationary"
-    efe_terms: EFETerms = field(default_factory=EFETerms)
-
-    def __post_init__(self):
-        _choice("agent.efe_form", self.efe_form, EFE_FORMS)
-        _int_at_least("agent.memory_y", self.memory_y, 0)
-        # The current control must be a regressor, or the EFE could not depend on it.
-        _int_at_least("agent.memory_u", self.memory_u, 1)
-        _int_at_least("agent.memory_other_y", self.memory_other_y, 0)
-        _positive("agent.alpha0", self.alpha0)
-        if not self.alpha0 > 1:
-            # beta/(alpha-1) is the predictive variance scale; it needs alpha > 1.
-            raise ConfigError("agent.alpha0", self.alpha0, "must be > 1 (the EFE uses beta/(alpha-1))")
-        _positive("agent.beta0", self.beta0)
-        _positive("agent.lambda0", self.lambda0)
-        _nonneg("agent.eta", self.eta)
-        _each("agent.goal_mean", self.goal_mean, _finite)
-        _each("agent.goal_var", self.goal_var, _positive)
-        _int_at_least("agent.n_grid", self.n_grid, 2)
-        _choice("agent.grid_search", self.grid_search, GRID_SEARCHES)
-        if not self.efe_terms.names():
-            raise ConfigError(
-                "agent.efe_terms",
-                dataclasses.asdict(self.efe_terms),
-                "must turn on at least one term (with none, every control has the same EFE and the agent always "
-                "takes u_min)",
-            )
-
-
 PROGRESS = ("auto", "bar", "log", "off")
 
 
@@ -215,22 +48,23 @@ class MCConfig:
     compile_cache: str = "auto"
 
     def __post_init__(self):
-        _int_at_least("mc.chunk_size", self.chunk_size, 1)
+        checks.int_at_least("mc.chunk_size", self.chunk_size, 1)
         if not self.compile_cache.strip():
             raise ConfigError("mc.compile_cache", self.compile_cache, "must be auto, off, or a folder path")
-        _int_at_least("mc.keep_trajectories", self.keep_trajectories, 0)
-        _choice("mc.progress", self.progress, PROGRESS)
-        _positive("mc.log_every_s", self.log_every_s)
+        checks.int_at_least("mc.keep_trajectories", self.keep_trajectories, 0)
+        checks.choice("mc.progress", self.progress, PROGRESS)
+        checks.positive("mc.log_every_s", self.log_every_s)
 
 
 @dataclass(frozen=True)
 class StatsConfig:
-    """Statistics settings."""
+    """Statistics settings; ``reference`` (default: the first condition) is paired against every other."""
 
     settle_tol: float = 0.1
+    reference: str | None = None
 
     def __post_init__(self):
-        _positive("stats.settle_tol", self.settle_tol)
+        checks.positive("stats.settle_tol", self.settle_tol)
 
 
 @dataclass(frozen=True)
@@ -244,44 +78,43 @@ class OutputConfig:
     episode_stats: bool = True
 
     def __post_init__(self):
-        _int_at_least("output.figure_episode", self.figure_episode, 0)
-        _choice("output.figure_format", self.figure_format, FIGURE_FORMATS)
+        checks.int_at_least("output.figure_episode", self.figure_episode, 0)
+        checks.choice("output.figure_format", self.figure_format, FIGURE_FORMATS)
 
 
 @dataclass(frozen=True)
 class ExperimentConfig:
-    """One experiment: plant, agents, horizon and Monte Carlo size."""
+    """One experiment: the plant, its conditions (named controller presets), horizon and Monte Carlo size.
+
+    ``conditions`` takes preset names (``configs/condition/<name>.yaml``), paths of such
+    files, or :class:`ConditionConfig` objects; they are resolved when the config is built.
+    """
 
     seed: int = 0
     episodes: int = 10000
     steps: int = 90
     dtype: str = "float64"
-    conditions: tuple[str, ...] = CONDITIONS
-    plant: PlantConfig = field(default_factory=PlantConfig)
+    conditions: tuple[Any, ...] = ("coupled", "uncoupled")
+    plant: Any = field(default_factory=MSDConfig)
     agent: AgentConfig = field(default_factory=AgentConfig)
     mc: MCConfig = field(default_factory=MCConfig)
     stats: StatsConfig = field(default_factory=StatsConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 
     def __post_init__(self):
-        _int_between("seed", self.seed, 0, UINT32_MAX)
+        checks.int_between("seed", self.seed, 0, UINT32_MAX)
         # episode ids 0 .. episodes-1 must fit in uint32
-        _int_between("episodes", self.episodes, 1, UINT32_MAX + 1)
-        _int_at_least("steps", self.steps, 1)
-        _choice("dtype", self.dtype, DTYPES)
-        if len(self.conditions) == 0:
-            raise ConfigError("conditions", list(self.conditions), "must name at least one condition")
-        for i, c in enumerate(self.conditions):
-            _choice(f"conditions[{i}]", c, CONDITIONS)
-        if len(set(self.conditions)) != len(self.conditions):
-            raise ConfigError("conditions", list(self.conditions), "must not repeat a condition")
-        n = self.plant.n_masses
+        checks.int_between("episodes", self.episodes, 1, UINT32_MAX + 1)
+        checks.int_at_least("steps", self.steps, 1)
+        checks.choice("dtype", self.dtype, DTYPES)
+        object.__setattr__(self, "conditions", conditions.resolve_all(self.conditions))
+        names = [c.name for c in self.conditions]
+        ref = self.stats.reference
+        if ref is not None and ref not in names:
+            raise ConfigError("stats.reference", ref, f"must be one of the conditions: {', '.join(names)}")
+        n = self.n_agents
         for key in ("goal_mean", "goal_var"):
-            values = getattr(self.agent, key)
-            if len(values) != n:
-                raise ConfigError(
-                    f"agent.{key}", list(values), f"must have one entry per agent ({n}, one per plant.mass)"
-                )
+            checks.length(f"agent.{key}", getattr(self.agent, key), n, f"agent ({n}, one per plant output)")
         if self.output.figures and self.output.figure_episode >= min(self.episodes, self.mc.keep_trajectories):
             raise ConfigError(
                 "output.figure_episode",
@@ -291,15 +124,55 @@ class ExperimentConfig:
             )
 
     @property
-    def n_agents(self) -> int:
-        return self.plant.n_masses
+    def signals(self) -> plants.Signals:
+        return self.plant.signals()
 
-    def with_condition(self, condition: str) -> ExperimentConfig:
-        """This config with ``agent.coupled`` set for a named condition."""
-        _choice("condition", condition, CONDITIONS)
-        return dataclasses.replace(
-            self, agent=dataclasses.replace(self.agent, coupled=(condition == "coupled"))
-        )
+    @property
+    def n_agents(self) -> int:
+        """One agent per plant output."""
+        return self.signals.n_outputs
+
+    @property
+    def condition_names(self) -> tuple[str, ...]:
+        return tuple(c.name for c in self.conditions)
+
+    @property
+    def reference(self) -> str:
+        return self.stats.reference if self.stats.reference is not None else self.conditions[0].name
+
+    def condition(self, name: str) -> ConditionConfig:
+        for c in self.conditions:
+            if c.name == name:
+                return c
+        raise ConfigError("condition", name, f"must be one of {', '.join(self.condition_names)}")
+
+    def settings(self, name: str) -> Any:
+        """The effective settings of a condition's controller: its base section plus the preset's values."""
+        return conditions.settings_of(self.condition(name), self._section)
+
+    def _section(self, section: str) -> Any:
+        return getattr(self, section)
+
+    def context(self, name: str | None = None) -> controllers.Context:
+        return controllers.Context(signals=self.signals, goal_mean=tuple(self.agent.goal_mean),
+                                   goal_var=tuple(self.agent.goal_var), steps=self.steps, dtype=self.dtype,
+                                   where="condition" if name is None else f"condition {name}")
+
+    def with_condition(self, name: str) -> ExperimentConfig:
+        """This config with only the named condition and, for an ARX-EFE one, ``agent`` set to its settings."""
+        cond = self.condition(name)
+        agent = self.settings(name) if controllers.entry(cond.controller).section == "agent" else self.agent
+        stats = dataclasses.replace(self.stats, reference=None)
+        return dataclasses.replace(self, conditions=(cond,), agent=agent, stats=stats)
+
+
+def check(cfg: ExperimentConfig) -> ExperimentConfig:
+    """Everything :class:`ExperimentConfig` cannot check alone: every condition's controller is
+    built for this plant (host-side, nothing compiled), so settings that do not fit the plant's
+    inputs and outputs fail here. Returns ``cfg``."""
+    for c in cfg.conditions:
+        controllers.build(c.controller, cfg.settings(c.name), cfg.context(c.name))
+    return cfg
 
 
 # --------------------------------------------------------------------------- from plain data
@@ -310,11 +183,16 @@ def _convert(name: str, tp: Any, value: Any) -> Any:
     if dataclasses.is_dataclass(tp):
         return from_dict(tp, value, prefix=name)
     origin = typing.get_origin(tp)
+    if origin is typing.Union or str(origin) == "types.UnionType":
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        return None if value is None else _convert(name, args[0], value)
     if origin is tuple:
         (item_tp, _) = typing.get_args(tp)
         if isinstance(value, (str, bytes)) or not isinstance(value, Sequence):
-            raise ConfigError(name, value, f"must be a list of {item_tp.__name__}")
+            raise ConfigError(name, value, f"must be a list of {getattr(item_tp, '__name__', 'values')}")
         return tuple(_convert(f"{name}[{i}]", item_tp, v) for i, v in enumerate(value))
+    if tp is Any:
+        return value
     if tp is bool:
         if not isinstance(value, bool):
             raise ConfigError(name, value, "must be true or false")
@@ -356,8 +234,24 @@ def from_dict(cls: type, data: Mapping[str, Any] | None, prefix: str = "") -> An
         raise ConfigError(
             dotted(unknown[0]), data[unknown[0]], f"unknown key; allowed keys{where}: {', '.join(names)}"
         )
-    kwargs = {k: _convert(dotted(k), hints[k], v) for k, v in data.items()}
+    kwargs = {}
+    for k, v in data.items():
+        if cls is ExperimentConfig and k == "plant":
+            kwargs[k] = _plant_from_dict(v)
+        elif cls is ExperimentConfig and k == "conditions":
+            kwargs[k] = conditions.from_data(v)
+        else:
+            kwargs[k] = _convert(dotted(k), hints[k], v)
     return cls(**kwargs)
+
+
+def _plant_from_dict(data: Any) -> Any:
+    if not isinstance(data, Mapping):
+        raise ConfigError("plant", data, "must be a mapping of keys to values")
+    name = data.get("name", MSDConfig.name)
+    if name not in plants.names():
+        raise ConfigError("plant.name", name, f"must be one of {', '.join(plants.names())}")
+    return from_dict(plants.entry(name).config, data, prefix="plant")
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
@@ -374,150 +268,17 @@ def to_dict(cfg: Any) -> dict[str, Any]:
     return lists(out)
 
 
-# --------------------------------------------------------------------------- Hydra compose
-
-
-def config_dir() -> str:
-    """Absolute path of the shipped YAML config folder (works for source and installed copies)."""
-    from importlib import resources
-
-    return str(resources.files("carx_jax.configs"))
-
-
-def register_resolvers() -> None:
-    """OmegaConf resolvers the shipped configs use (``carx_div`` for sweeps at a fixed step time)."""
-    from omegaconf import OmegaConf
-
-    if not OmegaConf.has_resolver("carx_div"):
-        OmegaConf.register_new_resolver("carx_div", lambda a, b: float(a) / float(b))
-
-
-def load_config(overrides: Sequence[str] = ()) -> ExperimentConfig:
-    """Compose the experiment config exactly as the CLI does, as frozen dataclasses.
-
-    Args:
-      overrides: Hydra override strings, e.g. ``["agent.coupled=false", "steps=30",
-        "experiment=published_code"]`` (``hydra.*`` overrides are accepted too).
-
-    Raises:
-      ConfigError: an override or value is invalid (names field, value, what is allowed).
-    """
-    from omegaconf import OmegaConf
-
-    composed = compose_config(overrides)
-    return from_omegaconf(OmegaConf.to_container(composed, resolve=True))
-
-
-def compose_config(overrides: Sequence[str] = (), *, with_hydra: bool = False):
-    """The composed (unresolved) OmegaConf config for ``overrides``, as the CLI composes it.
-
-    With ``with_hydra`` the ``hydra`` node is kept (run dir, sweeper params...).
-
-    Raises:
-      ConfigError: Hydra cannot compose the overrides; names the override that fails
-        (an unknown key, a preset that does not exist, bad syntax) and what is allowed.
-    """
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-    from hydra.errors import HydraException
-    from omegaconf.errors import OmegaConfBaseException
-
-    register_resolvers()
-    if GlobalHydra.instance().is_initialized():  # e.g. called from inside a Hydra app
-        GlobalHydra.instance().clear()
-    overrides = list(overrides)
-    with initialize_config_dir(config_dir=config_dir(), version_base=None):
-
-        def attempt(ov):
-            return compose(config_name="config", overrides=list(ov), return_hydra_config=with_hydra)
-
-        try:
-            return attempt(overrides)
-        except (HydraException, OmegaConfBaseException) as err:
-            raise _compose_error(overrides, err, attempt) from None
-
-
-def _compose_error(overrides: list[str], err: BaseException, attempt) -> ConfigError:
-    """A ConfigError naming the first override that Hydra cannot compose, and why."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-    from hydra.errors import HydraException, MissingConfigException
-    from omegaconf.errors import OmegaConfBaseException
-
-    parser = OverridesParser.create()
-    parsed = []
-    for text in overrides:
-        try:
-            parsed.append(parser.parse_overrides([text])[0])
-        except HydraException as perr:
-            return ConfigError(
-                "override", text, f"is not a valid Hydra override ({_one_line(perr)}); write key=value, a list as [a,b]"
-            )
-    for i, o in enumerate(parsed):  # the first prefix that fails names the culprit
-        try:
-            attempt(overrides[: i + 1])
-        except (HydraException, OmegaConfBaseException) as e:
-            err, culprit = e, o
-            break
-    else:
-        return ConfigError("overrides", overrides, f"Hydra could not compose them: {_one_line(err)}")
-    key = culprit.key_or_group
-    text = culprit.input_line.split("=", 1)[1] if "=" in culprit.input_line else None
-    value = text if culprit.is_sweep_override() else culprit.value()
-    if isinstance(err, MissingConfigException) and err.options:
-        return ConfigError(key, value, f"must be one of {', '.join(err.options)} (the presets of '{key}')")
-    message = _one_line(err)
-    if "No match in the defaults list" in message and text is not None:
-        return ConfigError(key, value, f"'{key}' is not in the defaults list; add it with +{key}={text}")
-    if message.startswith("Could not override") and not _is_group(key):
-        return ConfigError(key, value, _unknown_key_hint(key))
-    if culprit.is_sweep_override():
-        return ConfigError(key, value, "must be one value (a list is [a,b]); to sweep over values, run with -m")
-    return ConfigError(key, value, f"Hydra could not compose it: {message}")
-
-
-def _is_group(key: str) -> bool:
-    import os
-
-    return "/" in key or os.path.isdir(os.path.join(config_dir(), key))
-
-
-def _unknown_key_hint(key: str) -> str:
-    """``unknown key; allowed keys [in SECTION]: ...`` for a dotted key that is not in the config."""
-    cls, section = ExperimentConfig, []
-    for part in key.split(".")[:-1]:
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        tp = typing.get_type_hints(cls).get(part) if part in fields else None
-        if not (tp is not None and dataclasses.is_dataclass(tp)):
-            break
-        cls, section = tp, [*section, part]
-    names = ", ".join(f.name for f in dataclasses.fields(cls))
-    where = f" in {'.'.join(section)}" if section else ""
-    return f"unknown key; allowed keys{where}: {names}"
-
-
-def from_omegaconf(container: Mapping[str, Any]) -> ExperimentConfig:
-    """Build the dataclass config from a composed (resolved) Hydra config, minus ``hydra``."""
-    data = {k: v for k, v in container.items() if k not in ("hydra", "experiment")}
-    return from_dict(ExperimentConfig, data)
-
-
-def _one_line(err: BaseException) -> str:
-    return " ".join(str(err).split())
-
-
 __all__ = [
     "AgentConfig",
+    "ConditionConfig",
     "ConfigError",
     "EFETerms",
     "ExperimentConfig",
     "MCConfig",
     "OutputConfig",
-    "StatsConfig",
     "PlantConfig",
-    "compose_config",
-    "config_dir",
+    "StatsConfig",
+    "check",
     "from_dict",
-    "from_omegaconf",
-    "load_config",
     "to_dict",
 ]

@@ -1,20 +1,20 @@
-"""One episode as a pure function of its noise, run under ``lax.scan``, batched by ``vmap``.
+"""One episode as a pure function of its noise: a plant, a controller and the goal, under ``lax.scan``.
 
-Step k = 1..T of an episode, for every agent i at once (the issue's order):
+Step k = 1..T of an episode:
 
-  1. y_k is the reading (y_1 from the initial state);
-  2. x = regressor of the memories *before* y_k enters them;
-  3. score y_k: surprise under the belief before the update, goal NLL;
-  4. Normal-Gamma update with (x, y_k);
-  5. y_k enters the output memory; choose u_k by grid search over x(u) and
-     record the one-step prediction of y_{k+1};
+  1. y_k is the reading (y_1 from the initial state, with ``noise[0]``);
+  2. the controller reads y_k and returns u_k and its per-step ``info``;
+  3. y_k is scored against the task's goal: goal_nll = -log N(y_k; m*, v*);
+  4. the plant runs one agent step with u_k held (and the process noise w_k,
+     when the plant has any); z_k are its true outputs, and y_{k+1} is read
+     with ``noise[k]``.
 
-then the plant runs with the clamped controls and y_{k+1} is read with
-``noise[k]`` (row 0 is the first reading's noise).
-
-Episode e's noise is drawn from ``fold_in(key(seed), e)``: a result never
-depends on how many episodes run together, and two conditions run with the same
-seed see the same noise (common random numbers).
+The loop knows nothing of what the controller or the plant compute. Episode e's
+noise is drawn from ``fold_in(key(seed), e)``: a result never depends on how
+many episodes run together, and every condition of a run sees the same noise
+(common random numbers). Process noise and controller keys come from
+``fold_in`` of the same episode key, so the observation noise is the same with
+or without them.
 """
 
 from __future__ import annotations
@@ -26,242 +26,140 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from carx_jax import agent
-from carx_jax.agent import belief, memory
-from carx_jax.plants import get_plant
+from carx_jax import controllers, plants
 from carx_jax.types import Array, Trajectory
 
-
-class PlantStatic(NamedTuple):
-    """The plant settings that decide code, not numbers."""
-
-    name: str
-    integrator: str
-    substeps: int
+#: ``fold_in(episode_key, stream)`` streams beside the observation noise (drawn from the episode key itself).
+DISTURBANCE_STREAM, CONTROLLER_STREAM = 1, 2
 
 
-class EpisodeSpec(NamedTuple):
-    """Everything static about an episode: one compiled function per distinct spec."""
+class Goal(NamedTuple):
+    """The task's goal prior per output (traced): every condition is scored against it."""
 
-    plant: PlantStatic
-    agent: agent.AgentSpec
-    steps: int
-    dtype: str
+    mean: Array
+    var: Array
 
 
-class EpisodeParams(NamedTuple):
-    """Everything traced: plant constants and agent numbers (a sweep may vmap these).
-
-    ``log_norm[k]`` is ln Gamma(alpha_k + 1/2) - ln Gamma(alpha_k) with alpha_k = alpha0 + k/2,
-    the filter's alpha when scoring reading k + 1 (the same in every episode; a host
-    table keeps the surprise free of XLA's lgamma round-off).
-
-    ``features`` (agents, D) bool, or None for all: the regressor slots an agent
-    uses; the others are set to exactly 0. With False on the other agents' output
-    slots, the coupled layout runs uncoupled agents (see :func:`layout_spec`).
-    """
-
-    plant: Any
-    agent: agent.AgentParams
-    log_norm: Any = None  # (steps,) Student-t normaliser of the surprise at each step
-    features: Any = None
+def gaussian_nll(y: Array, mean: Array, var: Array) -> Array:
+    """-log N(y; mean, var): how far a reading is from the goal prior (lower is better)."""
+    return 0.5 * jnp.log(2.0 * jnp.pi * var) + 0.5 * (y - mean) ** 2 / var
 
 
 class Carry(NamedTuple):
-    state: Array  # plant state
-    y: Array  # (agents,) reading y_k, not yet scored
-    beliefs: belief.NormalGamma  # stacked over agents
-    mem: memory.Memory
+    state: Any  # plant state
+    y: Array  # (outputs,) reading y_k, not yet acted on
+    ctrl: Any  # controller state
 
 
-def make_spec(cfg) -> EpisodeSpec:
-    p = cfg.plant
-    return EpisodeSpec(
-        plant=PlantStatic(name=p.name, integrator=p.integrator, substeps=p.substeps),
-        agent=agent.make_spec(cfg),
-        steps=cfg.steps,
-        dtype=cfg.dtype,
-    )
+class Step(NamedTuple):
+    """What one step records: y_k, u_k, the true outputs z_k after the plant ran, the goal
+    NLL of y_k, and the controller's own ``info``."""
 
-
-def make_params(cfg) -> EpisodeParams:
-    dtype = jnp.dtype(cfg.dtype)
-    plant = get_plant(cfg.plant)
-    log_norm = [belief.student_t_log_norm(cfg.agent.alpha0 + 0.5 * k) for k in range(cfg.steps)]
-    return EpisodeParams(
-        plant=plant.make_params(cfg.plant, dtype),
-        agent=agent.make_params(cfg, dtype),
-        log_norm=jnp.asarray(np.asarray(log_norm), dtype=dtype),
-    )
-
-
-def layout_spec(spec: EpisodeSpec) -> EpisodeSpec:
-    """The spec of the program that runs ``spec``: always the coupled regressor layout.
-
-    An uncoupled agent runs as a coupled one whose other-agent slots are held at
-    exactly 0 (:func:`features`): their coefficients keep the prior (mean 0,
-    precision untouched, since the rank-one updates keep exact zeros) and every
-    other number is the uncoupled model's. So every condition of a run is one
-    program, compiled once, and a condition gives the same bits run alone or beside
-    the others.
-    """
-    mem = spec.agent.memory
-    return spec._replace(agent=spec.agent._replace(memory=mem._replace(coupled=True)))
-
-
-def features(spec: EpisodeSpec) -> np.ndarray:
-    """(agents, D) bool mask over :func:`layout_spec`'s regressor: the slots ``spec`` uses."""
-    own = layout_spec(spec).agent.memory.own_features()
-    return np.ones_like(own) if spec.agent.memory.coupled else own
+    y: Array
+    u: Array
+    z: Array
+    goal_nll: Array
+    info: Any
 
 
 class EpisodeFunctions(NamedTuple):
-    """One episode as three pure functions (see :func:`episode_functions`)."""
-
-    prepare: Callable[[EpisodeParams], Any]  # params -> per-step plant constants
-    start: Callable[[EpisodeParams, Array], Carry]  # (params, noise[0]) -> carry before step 1
-    step: Callable[[EpisodeParams, Any, Carry, Array, Array], tuple[Carry, Trajectory]]  # one agent step
+    prepare: Callable  # plant params -> plant constants (hoisted out of the time loop)
+    start: Callable  # (plant params, controller params, noise[0]) -> Carry
+    step: Callable  # (plant params, constants, controller params, goal, carry, noise_next, w, key) -> (Carry, Step)
 
 
-def episode_functions(spec: EpisodeSpec) -> EpisodeFunctions:
-    """The episode of ``spec`` split into ``prepare``, ``start`` and ``step``.
+def episode_functions(plant: plants.Plant, controller: controllers.Controller) -> EpisodeFunctions:
+    """One episode of ``plant`` under ``controller`` as ``prepare``, ``start`` and ``step``."""
 
-    ``step(params, prepared, carry, noise_next, log_norm)`` runs steps 1-5 of the
-    module docstring and the plant, and reads the next output with ``noise_next``;
-    ``log_norm`` is this step's entry of ``params.log_norm``.
-    """
-    plant = get_plant(spec.plant)
-    mspec = spec.agent.memory
-
-    def prepare(params: EpisodeParams):
-        return plant.discretize(params.plant)  # hoisted out of the time loop
-
-    def start(params: EpisodeParams, noise0: Array) -> Carry:
-        pp = params.plant
+    def start(pp, cp, noise0: Array) -> Carry:
         state0 = plant.init(pp)
-        return Carry(
-            state=state0,
-            y=plant.observe(pp, state0, noise0),
-            beliefs=agent.init(spec.agent, params.agent),
-            mem=memory.init(mspec, noise0.dtype),
-        )
+        y0 = plant.observe(pp, state0, noise0)
+        return Carry(state=state0, y=y0, ctrl=controller.init(cp, y0))
 
-    def step(
-        params: EpisodeParams, step_params, carry: Carry, noise_next: Array, log_norm: Array
-    ) -> tuple[Carry, Trajectory]:
-        pp, ap = params.plant, params.agent
-        zeros = jnp.zeros_like(carry.y)
-
-        def regressors(mem: memory.Memory) -> Array:
-            x = memory.regressors(mspec, mem)
-            return x if params.features is None else jnp.where(params.features, x, jnp.zeros_like(x))
-
+    def step(pp, constants, cp, goal: Goal, carry: Carry, noise_next: Array, w, key) -> tuple[Carry, Step]:
         y = carry.y
-        x = regressors(carry.mem)
-        beliefs, surprise = agent.update(carry.beliefs, x, y, log_norm)
-        goal_nll = belief.gaussian_nll(y, ap.goal_mean, ap.goal_var)
-        yhist = memory.push(carry.mem.yhist, y)
-        x0 = regressors(memory.Memory(yhist, memory.push(carry.mem.uhist, zeros)))
-        u, info = agent.act(spec.agent, ap, beliefs, x0)
-        state = plant.step(step_params, carry.state, u)
-        out = Trajectory(
-            y=y,
-            u=u,
-            z=plant.observe(pp, state, zeros),
-            pred_mean=info.pred_mean,
-            pred_var=info.pred_var,
-            surprise=surprise,
-            goal_nll=goal_nll,
-        )
-        nxt = Carry(
-            state=state,
-            y=plant.observe(pp, state, noise_next),
-            beliefs=beliefs,
-            mem=memory.Memory(yhist, memory.push(carry.mem.uhist, u)),
-        )
-        return nxt, out
+        ctrl, u, info = controller.step(cp, carry.ctrl, y, key)
+        state = plant.step(constants, carry.state, u, w)
+        out = Step(y=y, u=u, z=plant.observe(pp, state, jnp.zeros_like(y)), goal_nll=gaussian_nll(y, goal.mean, goal.var),
+                   info=info)
+        return Carry(state=state, y=plant.observe(pp, state, noise_next), ctrl=ctrl), out
 
-    return EpisodeFunctions(prepare, start, step)
+    return EpisodeFunctions(plant.prepare, start, step)
 
 
-def make_episode(spec: EpisodeSpec) -> Callable[[EpisodeParams, Array], Trajectory]:
-    """Pure function ``episode(params, noise) -> Trajectory`` of one episode.
+def batched_functions(plant: plants.Plant, controller: controllers.Controller, ctrl_axes: Any = None) -> EpisodeFunctions:
+    """:func:`episode_functions` with ``start`` and ``step`` vmapped over lanes (episodes).
 
-    ``noise`` is (steps + 1, agents) standard-normal; the result's fields are (steps, agents).
+    ``ctrl_axes`` is a pytree prefix of the controller params: 0 for a leaf with one
+    entry per lane (how conditions that share a program differ), None for a shared one.
+    The plant params, its constants and the goal are shared; the carry, the noise, the
+    disturbances and the keys are per lane.
     """
-    fns = episode_functions(spec)
-
-    def episode(params: EpisodeParams, noise: Array) -> Trajectory:
-        prepared = fns.prepare(params)
-        body = lambda carry, xs: fns.step(params, prepared, carry, *xs)  # noqa: E731
-        return jax.lax.scan(body, fns.start(params, noise[0]), (noise[1:], params.log_norm))[1]
-
-    return episode
-
-
-def make_batch(spec: EpisodeSpec, per_episode_features: bool = False) -> Callable[[EpisodeParams, Array], Trajectory]:
-    """``batch(params, noise) -> Trajectory`` of many episodes: one scan over time of a vmapped step.
-
-    The same numbers as ``vmap(make_episode(spec))`` (the same operations per element),
-    traced once per step rather than re-batched through the scan, which halves the
-    time spent tracing. ``noise`` is (episodes, steps + 1, agents) and the result's
-    fields are (episodes, steps, agents). With ``per_episode_features``,
-    ``params.features`` is (episodes, agents, D): each episode its own regressor mask
-    (how the conditions of a run share one batch).
-    """
-    fns = batched_functions(spec, per_episode_features)
-
-    def batch(params: EpisodeParams, noise: Array) -> Trajectory:
-        prepared = fns.prepare(params)
-        body = lambda carry, xs: fns.step(params, prepared, carry, *xs)  # noqa: E731
-        xs = (jnp.moveaxis(noise[:, 1:], 1, 0), params.log_norm)
-        _, traj = jax.lax.scan(body, fns.start(params, noise[:, 0]), xs)
-        return jax.tree.map(lambda f: jnp.moveaxis(f, 0, 1), traj)  # (episodes, steps, agents)
-
-    return batch
-
-
-def batched_functions(spec: EpisodeSpec, per_episode_features: bool = False) -> EpisodeFunctions:
-    """:func:`episode_functions` with ``start`` and ``step`` vmapped over episodes.
-
-    ``start(params, noise0)`` takes (episodes, agents) noise; ``step`` a carry and
-    noise batched over episodes, with this step's ``log_norm`` shared. The params are
-    shared, except ``features`` with ``per_episode_features`` ((episodes, agents, D)).
-    """
-    fns = episode_functions(spec)
-    axes = EpisodeParams(plant=None, agent=None, log_norm=None, features=0 if per_episode_features else None)
+    fns = episode_functions(plant, controller)
     return EpisodeFunctions(
         prepare=fns.prepare,
-        start=jax.vmap(fns.start, in_axes=(axes, 0)),
-        step=jax.vmap(fns.step, in_axes=(axes, None, 0, 0, None)),
+        start=jax.vmap(fns.start, in_axes=(None, ctrl_axes, 0)),
+        step=jax.vmap(fns.step, in_axes=(None, None, ctrl_axes, None, 0, 0, 0, 0)),
     )
 
 
-# XLA on the CPU compiles very small batches (seen: fewer than 8) into different
-# code, whose round-off differs in the last bit. Padding every batch to a multiple
-# of 8 makes an episode's result independent of how many run beside it, to the bit.
-BATCH_MULTIPLE = 8
+def scan_steps(fns: EpisodeFunctions, pp, constants, cp, goal: Goal, carry: Carry, noise: Array, w, keys,
+               tally: Callable | None = None, acc: Any = None):
+    """Run the steps of (a batch of) episodes: ``noise`` (steps, ...) holds the noise of
+    readings 2..T+1, ``w`` and ``keys`` the per-step disturbances and keys (or None).
+    With ``tally``, ``acc = tally(acc, step)`` is carried along (per-episode totals).
+    Returns ``(carry, acc, steps)`` with the Step fields stacked over time first."""
+
+    def body(c, xs):
+        episode, a = c
+        episode, out = fns.step(pp, constants, cp, goal, episode, *xs)
+        return (episode, a if tally is None else tally(a, out)), out
+
+    (carry, acc), steps = jax.lax.scan(body, (carry, acc), (noise, w, keys))
+    return carry, acc, steps
 
 
-@functools.lru_cache(maxsize=64)
-def batched_episodes(spec: EpisodeSpec) -> Callable[[EpisodeParams, Array], Trajectory]:
-    """The jitted batch function of a layout spec, per-episode features (compiled once per shape)."""
-    return jax.jit(make_batch(spec, per_episode_features=True))
+# --------------------------------------------------------------------------- noise
 
 
-def draw_noise_traced(seed: Array, episode_ids: Array, steps: int, n_agents: int) -> Array:
-    """Standard-normal noise (len(ids), steps + 1, agents) in float64, episode e from
-    ``fold_in(key(seed), e)``: the traceable form of :func:`episode_noise`."""
+def draw_noise_traced(seed: Array, episode_ids: Array, steps: int, n_outputs: int) -> Array:
+    """Standard-normal observation noise (len(ids), steps + 1, outputs) in float64, episode e
+    from ``fold_in(key(seed), e)``: the traceable form of :func:`episode_noise`."""
     root = jax.random.key(seed)
-    draw = lambda e: jax.random.normal(jax.random.fold_in(root, e), (steps + 1, n_agents), jnp.float64)  # noqa: E731
+    draw = lambda e: jax.random.normal(jax.random.fold_in(root, e), (steps + 1, n_outputs), jnp.float64)  # noqa: E731
     return jax.vmap(draw)(episode_ids)
 
 
-draw_noise = jax.jit(draw_noise_traced, static_argnames=("steps", "n_agents"))
+def draw_disturbances_traced(seed: Array, episode_ids: Array, steps: int, n: int) -> Array:
+    """Standard-normal process noise (len(ids), steps, n), episode e from
+    ``fold_in(fold_in(key(seed), e), DISTURBANCE_STREAM)``."""
+    root = jax.random.key(seed)
+
+    def draw(e):
+        return jax.random.normal(jax.random.fold_in(jax.random.fold_in(root, e), DISTURBANCE_STREAM), (steps, n),
+                                 jnp.float64)
+
+    return jax.vmap(draw)(episode_ids)
+
+
+def controller_keys_traced(seed: Array, episode_ids: Array, steps: int) -> Array:
+    """PRNG keys (len(ids), steps): step k of episode e gets
+    ``fold_in(fold_in(fold_in(key(seed), e), CONTROLLER_STREAM), k)``."""
+    root = jax.random.key(seed)
+
+    def keys(e):
+        base = jax.random.fold_in(jax.random.fold_in(root, e), CONTROLLER_STREAM)
+        return jax.vmap(lambda k: jax.random.fold_in(base, k))(jnp.arange(steps, dtype=jnp.uint32))
+
+    return jax.vmap(keys)(episode_ids)
+
+
+draw_noise = jax.jit(draw_noise_traced, static_argnames=("steps", "n_outputs"))
+_draw_disturbances = jax.jit(draw_disturbances_traced, static_argnames=("steps", "n"))
 
 
 def episode_noise(seed: int, episode_ids, steps: int, n_agents: int, dtype="float64") -> Array:
-    """Standard-normal observation noise (len(ids), steps + 1, agents) of the given episodes.
+    """Standard-normal observation noise (len(ids), steps + 1, outputs) of the given episodes.
 
     Drawn in float64 from ``fold_in(key(seed), e)`` and then cast, so float32 runs see
     the same noise as float64 runs, rounded.
@@ -270,36 +168,132 @@ def episode_noise(seed: int, episode_ids, steps: int, n_agents: int, dtype="floa
     return draw_noise(jnp.uint32(seed), ids, steps, n_agents).astype(dtype)
 
 
-def rollout(cfg, noise) -> Trajectory:
-    """Run ``noise.shape[0]`` episodes of ``cfg`` on the given noise.
+def episode_disturbances(seed: int, episode_ids, steps: int, n: int, dtype="float64") -> Array:
+    """Standard-normal process noise (len(ids), steps, n) of the given episodes (see :func:`episode_noise`)."""
+    ids = jnp.asarray(np.asarray(episode_ids, dtype=np.uint32))
+    return _draw_disturbances(jnp.uint32(seed), ids, steps, n).astype(dtype)
+
+
+# --------------------------------------------------------------------------- batches of episodes
+
+# XLA on the CPU compiles very small batches (seen: fewer than 8) into different
+# code, whose round-off differs in the last bit. Padding every batch to a multiple
+# of 8 makes an episode's result independent of how many run beside it, to the bit.
+BATCH_MULTIPLE = 8
+
+
+def padded(n: int, multiple: int = BATCH_MULTIPLE) -> int:
+    return -(-max(n, 1) // multiple) * multiple
+
+
+_BATCH_PROGRAMS: dict = {}
+
+
+def batch_program(plant: plants.Plant, controller: controllers.Controller) -> Callable:
+    """``jit(batch)(plant_params, ctrl_params, goal, noise, w, keys) -> Step`` of many episodes,
+    one scan over time of a vmapped step, the Step fields (episodes, steps, ...).
+
+    Compiled once per plant and controller layout: controllers of the same name and
+    layout have the same code, so the first one's functions serve them all.
+    """
+    key = (plant.static, controller.name, controller.layout)
+    if key not in _BATCH_PROGRAMS:
+        fns = batched_functions(plant, controller)
+
+        def batch(pp, cp, goal, noise, w, keys):
+            constants = fns.prepare(pp)
+            lanes = lambda a: None if a is None else jnp.moveaxis(a, 1, 0)  # noqa: E731
+            _, _, steps = scan_steps(fns, pp, constants, cp, goal, fns.start(pp, cp, noise[:, 0]),
+                                     lanes(noise[:, 1:]), lanes(w), lanes(keys))
+            return jax.tree.map(lambda f: jnp.moveaxis(f, 0, 1), steps)
+
+        _BATCH_PROGRAMS[key] = jax.jit(batch)
+    return _BATCH_PROGRAMS[key]
+
+
+def goal_of(cfg, dtype) -> Goal:
+    return Goal(mean=jnp.asarray(cfg.agent.goal_mean, dtype), var=jnp.asarray(cfg.agent.goal_var, dtype))
+
+
+def rollout_condition(cfg, name: str, noise, disturbances=None) -> dict[str, np.ndarray]:
+    """Run ``noise.shape[0]`` episodes of the condition ``name`` of ``cfg`` on the given noise.
 
     Args:
       cfg: an :class:`carx_jax.config.ExperimentConfig` (``cfg.episodes`` is ignored here).
-      noise: standard-normal draws, (episodes, steps + 1, agents); row 0 is the first reading's.
+      name: one of ``cfg.conditions``.
+      noise: standard-normal observation noise, (episodes, steps + 1, outputs); row 0 is the
+        first reading's.
+      disturbances: standard-normal process noise (episodes, steps, n) when the plant has any
+        (see :func:`episode_disturbances`).
 
     Returns:
-      Trajectory with fields shaped (episodes, steps, agents).
+      ``{field: (episodes, steps, width)}`` for ``y``, ``u``, ``z``, ``goal_nll`` and the
+      controller's ``info`` fields.
     """
-    expected = (cfg.steps + 1, cfg.n_agents)
+    from carx_jax.config import check
+
+    check(cfg)
+    dtype = jnp.dtype(cfg.dtype)
+    plant = plants.build(cfg.plant, dtype)
+    controller = controllers.build(cfg.condition(name).controller, cfg.settings(name), cfg.context(name))
+    expected = (cfg.steps + 1, plant.signals.n_outputs)
     shape = tuple(np.shape(noise))
     if len(shape) != 3 or shape[1:] != expected:
         raise ValueError(
             f"noise has shape {shape}: must be (episodes, steps + 1, agents) = (E, {expected[0]}, {expected[1]})"
         )
-    spec = make_spec(cfg)
-    noise = jnp.asarray(noise, dtype=cfg.dtype)
     n = shape[0]
-    padded = -(-max(n, 1) // BATCH_MULTIPLE) * BATCH_MULTIPLE
-    if padded != n:  # repeat the last episode's noise; the extra rows are dropped
-        noise = jnp.concatenate([noise, jnp.broadcast_to(noise[-1:], (padded - n,) + expected)])
-    mask = features(spec)
-    params = make_params(cfg)._replace(features=jnp.asarray(np.broadcast_to(mask, (padded,) + mask.shape)))
-    traj = batched_episodes(layout_spec(spec))(params, noise)
-    return traj if padded == n else Trajectory(*(f[:n] for f in traj))
+    n_w = plant.signals.disturbances
+    if n_w and disturbances is None:
+        raise ValueError(f"plant.process_noise_var > 0: pass disturbances of shape ({n}, {cfg.steps}, {n_w})")
+    if n_w and tuple(np.shape(disturbances)) != (n, cfg.steps, n_w):
+        raise ValueError(f"disturbances have shape {np.shape(disturbances)}: must be ({n}, {cfg.steps}, {n_w})")
+    size = padded(n)
+    pad = lambda a: a if size == n else jnp.concatenate([a, jnp.broadcast_to(a[-1:], (size - n,) + a.shape[1:])])  # noqa: E731
+    noise = pad(jnp.asarray(noise, dtype))
+    w = pad(jnp.asarray(disturbances, dtype)) if n_w else None
+    keys = None
+    if controller.uses_key:
+        raise ValueError(f"rollout_condition: the {controller.name} controller draws keys; use carx_jax.montecarlo.run")
+    steps = batch_program(plant, controller)(plant.params, controller.params, goal_of(cfg, dtype), noise, w, keys)
+    out = {"y": steps.y, "u": steps.u, "z": steps.z, "goal_nll": steps.goal_nll, **steps.info._asdict()}
+    return {k: np.asarray(v[:n]) for k, v in out.items()}
+
+
+def rollout(cfg, noise) -> Trajectory:
+    """The paper's agents (``cfg.agent``, coupled or not) on the given noise, as a Trajectory.
+
+    Args:
+      cfg: an :class:`carx_jax.config.ExperimentConfig`; its ``agent`` section is run
+        (``cfg.conditions`` is ignored; see :func:`rollout_condition` for any condition).
+      noise: standard-normal draws, (episodes, steps + 1, agents); row 0 is the first reading's.
+
+    Returns:
+      Trajectory with fields shaped (episodes, steps, agents).
+    """
+    return _trajectory(rollout_condition(_paper_agent(cfg), "agent", noise))
+
+
+@functools.lru_cache(maxsize=32)
+def _paper_condition(coupled: bool):
+    from carx_jax.conditions import ConditionConfig
+
+    return ConditionConfig(name="agent", controller="arx_efe", settings={"coupled": coupled})
+
+
+def _paper_agent(cfg):
+    import dataclasses
+
+    stats = dataclasses.replace(cfg.stats, reference=None)
+    return dataclasses.replace(cfg, conditions=(_paper_condition(cfg.agent.coupled),), stats=stats)
+
+
+def _trajectory(fields: dict[str, np.ndarray]) -> Trajectory:
+    return Trajectory(**{f: jnp.asarray(fields[f]) for f in Trajectory._fields})
 
 
 def simulate(cfg) -> Trajectory:
-    """All ``cfg.episodes`` episodes with noise drawn from ``cfg.seed`` (see :func:`episode_noise`).
+    """All ``cfg.episodes`` episodes of the paper's agents (``cfg.agent``), noise drawn from ``cfg.seed``.
 
     The episodes run in chunks of ``cfg.mc.chunk_size`` through one compiled shape
     (the last chunk padded); the result is the same, to the bit, for any chunk size.

@@ -29,12 +29,4 @@ def matvec(m: Array, x: Array) -> Array:
     return acc
 
 
-def matmul(a: Array, b: Array) -> Array:
-    """a @ b for (n, k) and (k, m) matrices, as k rank-one updates."""
-    acc = a[:, 0:1] * b[0:1, :]
-    for k in range(1, a.shape[1]):
-        acc = acc + a[:, k : k + 1] * b[k : k + 1, :]
-    return acc
-
-
-__all__ = ["dot", "matmul", "matvec"]
+__all__ = ["dot", "matvec"]

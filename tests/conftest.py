@@ -23,3 +23,12 @@ def oracle_kwargs(cfg):
 @pytest.fixture
 def rng():
     return np.random.default_rng(20241)
+
+
+def belief_from(mean0, precision0, alpha0, beta0):
+    """A Normal-Gamma belief from its prior parameters (precision0 symmetric positive definite)."""
+    import jax.numpy as jnp
+
+    from carx_jax.agent.belief import NormalGamma
+
+    return NormalGamma(mean=mean0, chol=jnp.linalg.cholesky(precision0), alpha=alpha0, beta=beta0)

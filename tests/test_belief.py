@@ -4,16 +4,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import belief_from
 from oracle import batch_posterior
 
 from carx_jax.agent import belief as ng
+from carx_jax.episode import gaussian_nll
 
 RTOL = 1e-10
 Z_BOUND = 4.5  # |estimate - truth| / SE for Monte Carlo checks (false alarm ~ 7e-6 each)
 
 
 def run_filter(X, y, mu0, lam0, a0, b0, jit=True):
-    b = ng.init(jnp.asarray(mu0), jnp.asarray(lam0), jnp.asarray(a0), jnp.asarray(b0))
+    b = belief_from(jnp.asarray(mu0), jnp.asarray(lam0), jnp.asarray(a0), jnp.asarray(b0))
     upd = jax.jit(ng.update) if jit else ng.update
     for x, yy in zip(X, y):
         b = upd(b, jnp.asarray(x), jnp.asarray(yy))
@@ -39,7 +41,7 @@ def test_recursive_equals_batch_posterior(d, n, jit, rng):
 
 def test_beta_grows_and_precision_stays_pd(rng):
     d = 4
-    b = ng.init(jnp.zeros(d), jnp.eye(d), jnp.asarray(2.0), jnp.asarray(3.0))
+    b = belief_from(jnp.zeros(d), jnp.eye(d), jnp.asarray(2.0), jnp.asarray(3.0))
     upd = jax.jit(ng.update)
     betas = [float(b.beta)]
     for _ in range(500):
@@ -110,5 +112,5 @@ def test_logpdf_integrates_to_one_and_matches_formula():
     grid = np.linspace(-60, 60, 600_001)
     dens = np.exp(np.asarray(jax.vmap(lambda v: ng.student_t_logpdf(v, pred))(jnp.asarray(grid))))
     np.testing.assert_allclose(np.trapezoid(dens, grid), 1.0, rtol=1e-6)
-    nll = ng.gaussian_nll(jnp.asarray(1.5), jnp.asarray(1.0), jnp.asarray(2.0))
+    nll = gaussian_nll(jnp.asarray(1.5), jnp.asarray(1.0), jnp.asarray(2.0))
     np.testing.assert_allclose(float(nll), 0.5 * np.log(2 * np.pi * 2.0) + 0.25 / 4.0 * 1.0, rtol=1e-14)

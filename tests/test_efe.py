@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+from conftest import belief_from
 import pytest
 
 import carx_jax
@@ -21,7 +22,7 @@ def random_belief(rng, d, zero_block=None):
         lam[:, zero_block] = 0.0
         lam[zero_block, zero_block] = 1.0
         mu[zero_block] = 0.0
-    b = ng.init(jnp.asarray(mu), jnp.asarray(lam), jnp.asarray(2.0 + rng.random() * 5), jnp.asarray(0.1 + rng.random()))
+    b = belief_from(jnp.asarray(mu), jnp.asarray(lam), jnp.asarray(2.0 + rng.random() * 5), jnp.asarray(0.1 + rng.random()))
     return b, mu, lam
 
 

@@ -5,6 +5,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+from conftest import belief_from
 import pytest
 
 import carx_jax
@@ -25,7 +26,7 @@ def random_states(rng, n, d, j, zero_u_block):
         x0[:, j:] = 0.0
     alpha = rng.uniform(1.5, 60.0, n)
     beta = 10.0 ** rng.uniform(-4, 1, n)
-    beliefs = jax.vmap(ng.init)(jnp.asarray(mu), jnp.asarray(lam), jnp.asarray(alpha), jnp.asarray(beta))
+    beliefs = jax.vmap(belief_from)(jnp.asarray(mu), jnp.asarray(lam), jnp.asarray(alpha), jnp.asarray(beta))
     params = efe.EFEParams(
         goal_mean=jnp.asarray(rng.uniform(-2, 3, n)),
         goal_var=jnp.asarray(10.0 ** rng.uniform(-2, 1, n)),

@@ -33,6 +33,7 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
+from conftest import belief_from
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -113,7 +114,7 @@ def filter_scan(d: int):
             b = ng.update(b, *xy)
             return b, (b, ng.precision(b))
 
-        return jax.lax.scan(body, ng.init(mu0, lam0, alpha0, beta0), (x, y))[1]
+        return jax.lax.scan(body, belief_from(mu0, lam0, alpha0, beta0), (x, y))[1]
 
     return jax.jit(run)
 
@@ -291,7 +292,7 @@ def efe_check(form, c):
     """Assert the exact properties of one choice; return (oracle gap of the choice, its rounding
     bound, how many grid points lie within that bound of the oracle's minimum)."""
     n_grid, terms = c["static"]
-    b = ng.init(jnp.asarray(c["mu"]), jnp.asarray(c["lam"]), jnp.asarray(c["alpha"]), jnp.asarray(c["beta"]))
+    b = belief_from(jnp.asarray(c["mu"]), jnp.asarray(c["lam"]), jnp.asarray(c["alpha"]), jnp.asarray(c["beta"]))
     p = efe.EFEParams(
         goal_mean=jnp.asarray(c["goal_mean"]), goal_var=jnp.asarray(c["goal_var"]), eta=jnp.asarray(c["eta"])
     )
@@ -587,7 +588,7 @@ def test_regression_grid_end_inside_limits():
     lo, hi = -0.9484828356860961, 9.051517164313903
     assert 0.5 * (hi + lo) - 0.5 * (hi - lo) < lo  # the unclipped formula does round outside
     d = EFE_D
-    b = ng.init(jnp.zeros(d), jnp.eye(d), jnp.asarray(2.0), jnp.asarray(1.0))
+    b = belief_from(jnp.zeros(d), jnp.eye(d), jnp.asarray(2.0), jnp.asarray(1.0))
     p = efe.EFEParams(goal_mean=jnp.asarray(0.0), goal_var=jnp.asarray(1.0), eta=jnp.asarray(0.0))
     # J grows with |u| here, so the lower end (the smaller |u|) is chosen
     act = jax.jit(lambda b, x, p: efe.act(b, x, EFE_J, (lo, hi), p, n_grid=2))

@@ -42,36 +42,16 @@ class AgentParams(NamedTuple):
     goal_var: Array  # (agents,)
 
 
-def make_spec(cfg) -> AgentSpec:
-    """Static spec from an :class:`carx_jax.config.ExperimentConfig`."""
-    a = cfg.agent
-    mem = MemorySpec(
-        n_agents=cfg.n_agents,
-        memory_y=a.memory_y,
-        memory_u=a.memory_u,
-        memory_other_y=a.memory_other_y,
-        coupled=a.coupled,
-    )
-    return AgentSpec(
-        memory=mem,
-        n_grid=a.n_grid,
-        efe_form=a.efe_form,
-        terms=a.efe_terms.names(),
-        grid_search=a.grid_search,
-        u_limits=(float(cfg.plant.u_min), float(cfg.plant.u_max)),
-    )
-
-
-def make_params(cfg, dtype) -> AgentParams:
-    a = cfg.agent
+def make_params(settings, dtype) -> AgentParams:
+    """Traced params from an :class:`carx_jax.controllers.arx_efe.AgentConfig`."""
     arr = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
     return AgentParams(
-        alpha0=arr(a.alpha0),
-        beta0=arr(a.beta0),
-        lambda0=arr(a.lambda0),
-        eta=arr(a.eta),
-        goal_mean=arr(a.goal_mean),
-        goal_var=arr(a.goal_var),
+        alpha0=arr(settings.alpha0),
+        beta0=arr(settings.beta0),
+        lambda0=arr(settings.lambda0),
+        eta=arr(settings.eta),
+        goal_mean=arr(settings.goal_mean),
+        goal_var=arr(settings.goal_var),
     )
 
 
@@ -136,7 +116,6 @@ __all__ = [
     "efe",
     "init",
     "make_params",
-    "make_spec",
     "memory",
     "update",
 ]

@@ -54,11 +54,6 @@ class Predictive(NamedTuple):
     scale2: Array
 
 
-def init(mean0: Array, precision0: Array, alpha0: Array, beta0: Array) -> NormalGamma:
-    """Belief from prior parameters (precision0 must be symmetric positive definite)."""
-    return NormalGamma(mean=mean0, chol=jnp.linalg.cholesky(precision0), alpha=alpha0, beta=beta0)
-
-
 def precision(belief: NormalGamma) -> Array:
     """Lambda = L L', exactly symmetric (the lower triangle mirrored from the upper one).
 
@@ -96,11 +91,6 @@ def backward(chol: Array, b: Array) -> Array:
             acc = acc - chol[k, i] * out[k]
         out[i] = acc / chol[i, i]
     return jnp.stack(out)
-
-
-def solve(belief: NormalGamma, x: Array) -> Array:
-    """Lambda^-1 x = L'^-1 L^-1 x."""
-    return backward(belief.chol, forward(belief.chol, x))
 
 
 def quad(belief: NormalGamma, x: Array) -> Array:
@@ -192,8 +182,3 @@ def student_t_logpdf(y: Array, pred: Predictive, log_norm: Array | None = None) 
     if log_norm is None:
         log_norm = gammaln(0.5 * (nu + 1.0)) - gammaln(0.5 * nu)
     return log_norm - 0.5 * jnp.log(jnp.pi * nu * pred.scale2) - 0.5 * (nu + 1.0) * jnp.log1p(z2)
-
-
-def gaussian_nll(y: Array, mean: Array, var: Array) -> Array:
-    """-log N(y; mean, var)."""
-    return 0.5 * jnp.log(2.0 * jnp.pi * var) + 0.5 * (y - mean) ** 2 / var

@@ -3,19 +3,20 @@
 Equation of motion (paper, eq. of motion in Sec. 4.1), mass i attached to mass
 i-1 (mass 0 is the wall) by spring k_i and damper c_i:
 
-    M zdd = -C zd - K z + u,   K = tridiag(-k_{i+1}, k_i + k_{i+1}, -k_{i+1}),
+    M zdd = -C zd - K z + u + w,   K = tridiag(-k_{i+1}, k_i + k_{i+1}, -k_{i+1}),
 
-and C likewise from c. State order is ``[z_1..z_n, v_1..v_n]``; the agents read
-the positions plus Gaussian noise.
+and C likewise from c. State order is ``[z_1..z_n, v_1..v_n]``; agent i pushes
+mass i (input i) and reads its position (output i) plus Gaussian noise; ``w``
+is an optional process noise: zero-mean Gaussian forces of variance
+``process_noise_var`` on each mass, held over an agent step.
 
 The plant is linear, so every integrator here is an affine map per substep,
 ``s' = A s + B u``, and ``substeps`` of them with the control held compose into
-one affine map per agent step, ``s' = Phi s + Gamma u``. :func:`discretize`
-computes (Phi, Gamma) once per episode; :func:`step` applies it.
-:func:`substep` is the same update written out as formulas, for tests and for
-plants that cannot be composed.
+one affine map per agent step, ``s' = Phi s + Gamma u`` (:func:`discretize`,
+once per episode; :func:`step` applies it). :func:`substep` is the same update
+written out as formulas, for tests.
 
-Integrators (``integrator``):
+Integrators (``integrator``, chosen once in the factory):
   * ``verlet``: velocity (Stormer-)Verlet, z' = z + dt v + dt^2/2 a, v' = v +
     dt/2 (a + a'). Damping makes a' depend on v'; the implicit equation is linear
     and solved exactly, so the scheme is second order.
@@ -29,14 +30,82 @@ Integrators (``integrator``):
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import dataclasses
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import expm
 
-from carx_jax import linalg
+from carx_jax import checks, linalg, plants
 from carx_jax.types import Array
+
+NAME = "msd_chain"
+INTEGRATORS = ("verlet", "exact", "legacy")
+
+
+@dataclasses.dataclass(frozen=True)
+class MSDConfig:
+    """The plant section (``plant.*``): a chain of masses, springs and dampers.
+
+    Mass i hangs from mass i-1 (mass 0 is the wall) through spring ``stiffness[i]``
+    and damper ``damping[i]``; agent i pushes mass i and reads its position.
+    """
+
+    name: str = NAME
+    integrator: str = "verlet"
+    mass: tuple[float, ...] = (1.0, 1.0)
+    damping: tuple[float, ...] = (0.1, 0.1)
+    stiffness: tuple[float, ...] = (1.0, 1.0)
+    init_position: tuple[float, ...] = (0.0, 0.0)
+    init_velocity: tuple[float, ...] = (0.0, 0.0)
+    dt: float = 0.01
+    substeps: int = 120
+    u_min: float = -1.0
+    u_max: float = 1.0
+    obs_noise_var: float = 1e-5
+    process_noise_var: float = 0.0
+
+    def __post_init__(self):
+        checks.choice("plant.name", self.name, (NAME,))
+        checks.choice("plant.integrator", self.integrator, INTEGRATORS)
+        checks.each("plant.mass", self.mass, checks.positive)
+        n = len(self.mass)
+        for key in ("damping", "stiffness", "init_position", "init_velocity"):
+            checks.length(f"plant.{key}", getattr(self, key), n, f"mass ({n}, like plant.mass)")
+        checks.each("plant.damping", self.damping, checks.finite)
+        checks.each("plant.stiffness", self.stiffness, checks.finite)
+        checks.each("plant.init_position", self.init_position, checks.finite)
+        checks.each("plant.init_velocity", self.init_velocity, checks.finite)
+        checks.positive("plant.dt", self.dt)
+        checks.int_at_least("plant.substeps", self.substeps, 1)
+        checks.finite("plant.u_min", self.u_min)
+        checks.finite("plant.u_max", self.u_max)
+        if not self.u_min < self.u_max:
+            raise checks.ConfigError("plant.u_min", self.u_min, f"must be < plant.u_max ({self.u_max})")
+        checks.nonneg("plant.obs_noise_var", self.obs_noise_var)
+        checks.nonneg("plant.process_noise_var", self.process_noise_var)
+
+    @property
+    def n_masses(self) -> int:
+        return len(self.mass)
+
+    @property
+    def step_seconds(self) -> float:
+        """Simulated time of one agent step (dt * substeps)."""
+        return self.dt * self.substeps
+
+    def signals(self) -> plants.Signals:
+        n = self.n_masses
+        return plants.Signals(
+            outputs=tuple(f"mass {i + 1}" for i in range(n)),
+            inputs=tuple(f"force {i + 1}" for i in range(n)),
+            drives=tuple(range(n)),
+            u_min=(float(self.u_min),) * n,
+            u_max=(float(self.u_max),) * n,
+            step_seconds=self.step_seconds,
+            disturbances=n if self.process_noise_var > 0 else 0,
+        )
 
 
 class MSDParams(NamedTuple):
@@ -50,15 +119,17 @@ class MSDParams(NamedTuple):
     u_max: Array  # ()
     obs_noise_std: Array  # ()
     init_state: Array  # (2n,)
+    process_noise_std: Array | float = 0.0  # ()
 
 
 class MSDStep(NamedTuple):
-    """One agent step as an affine map of the state: s' = phi s + gamma clip(u)."""
+    """One agent step as an affine map of the state: s' = phi s + gamma (clip(u) + w_std w)."""
 
     phi: Array  # (2n, 2n)
     gamma: Array  # (2n, n)
     u_min: Array
     u_max: Array
+    w_std: Array | float = 0.0
 
 
 def chain_matrix(coef: Array) -> Array:
@@ -91,32 +162,6 @@ def continuous(params: MSDParams) -> tuple[Array, Array]:
     return a, b
 
 
-def substep(params: MSDParams, state: Array, u: Array, integrator: str) -> Array:
-    """One substep of length dt with control u (already clamped), written as formulas."""
-    n = params.mass.shape[0]
-    z, v = state[:n], state[n:]
-    dt = params.dt
-    a0 = accel(params, z, v, u)
-    if integrator == "verlet":
-        z1 = z + dt * v + 0.5 * dt**2 * a0
-        # v1 = v + dt/2 (a0 + M^-1(-C v1 - K z1 + u))  <=>  (I + dt/2 M^-1 C) v1 = rhs
-        c = chain_matrix(params.damping)
-        k = chain_matrix(params.stiffness)
-        lhs = jnp.eye(n, dtype=state.dtype) + 0.5 * dt * c / params.mass[:, None]
-        rhs = v + 0.5 * dt * (a0 + (-k @ z1 + u) / params.mass)
-        v1 = jnp.linalg.solve(lhs, rhs)
-        return jnp.concatenate([z1, v1])
-    if integrator == "legacy":
-        return state + dt * jnp.concatenate([v, a0]) + dt * jnp.concatenate([0.5 * dt * u, u]) / jnp.tile(
-            params.mass, 2
-        )
-    if integrator == "exact":
-        a, b = continuous(params)
-        phi, gamma = _zoh(a, b, dt)
-        return phi @ state + gamma @ u
-    raise ValueError(f"plant.integrator = {integrator!r}: must be one of verlet, exact, legacy")
-
-
 def _zoh(a: Array, b: Array, dt: Array) -> tuple[Array, Array]:
     """Zero-order-hold discretisation via the augmented matrix exponential."""
     ns, nu = b.shape
@@ -125,51 +170,123 @@ def _zoh(a: Array, b: Array, dt: Array) -> tuple[Array, Array]:
     return e[:ns, :ns], e[:ns, ns:]
 
 
-def substep_map(params: MSDParams, integrator: str) -> tuple[Array, Array]:
-    """(A_d, B_d) with substep(s, u) = A_d s + B_d u, read off the formulas by linearity."""
+# --------------------------------------------------------------------------- integrators
+
+
+def _verlet_substep(params: MSDParams, state: Array, u: Array) -> Array:
     n = params.mass.shape[0]
-    if integrator == "exact":
-        return _zoh(*continuous(params), params.dt)
-    zero_u = jnp.zeros((n,), params.mass.dtype)
-    eye_s = jnp.eye(2 * n, dtype=params.mass.dtype)
-    a_d = jax.vmap(lambda s: substep(params, s, zero_u, integrator), out_axes=1)(eye_s)
-    zero_s = jnp.zeros((2 * n,), params.mass.dtype)
-    b_d = jax.vmap(lambda e: substep(params, zero_s, e, integrator), out_axes=1)(jnp.eye(n, dtype=params.mass.dtype))
-    return a_d, b_d
+    z, v = state[:n], state[n:]
+    dt = params.dt
+    a0 = accel(params, z, v, u)
+    z1 = z + dt * v + 0.5 * dt**2 * a0
+    # v1 = v + dt/2 (a0 + M^-1(-C v1 - K z1 + u))  <=>  (I + dt/2 M^-1 C) v1 = rhs
+    c = chain_matrix(params.damping)
+    k = chain_matrix(params.stiffness)
+    lhs = jnp.eye(n, dtype=state.dtype) + 0.5 * dt * c / params.mass[:, None]
+    rhs = v + 0.5 * dt * (a0 + (-k @ z1 + u) / params.mass)
+    v1 = jnp.linalg.solve(lhs, rhs)
+    return jnp.concatenate([z1, v1])
 
 
-def discretize(params: MSDParams, *, integrator: str, substeps: int) -> MSDStep:
-    """Compose ``substeps`` substeps with the control held into one affine map.
+def _legacy_substep(params: MSDParams, state: Array, u: Array) -> Array:
+    n = params.mass.shape[0]
+    z, v = state[:n], state[n:]
+    dt = params.dt
+    a0 = accel(params, z, v, u)
+    return state + dt * jnp.concatenate([v, a0]) + dt * jnp.concatenate([0.5 * dt * u, u]) / jnp.tile(params.mass, 2)
 
-    With the augmented matrix G = [[A_d, B_d], [0, I]], G^N = [[A_d^N, sum_i A_d^i B_d], [0, I]].
-    For ``exact`` the composition is the same ZOH over N dt, computed directly.
+
+def _exact_substep(params: MSDParams, state: Array, u: Array) -> Array:
+    phi, gamma = _zoh(*continuous(params), params.dt)
+    return phi @ state + gamma @ u
+
+
+def _composed_by_linearity(substep: Callable) -> Callable[[MSDParams, int], tuple[Array, Array]]:
+    """``substeps`` substeps with the control held, as one affine map (Phi, Gamma).
+
+    The substep's (A_d, B_d) are read off its formulas by linearity; with the
+    augmented matrix G = [[A_d, B_d], [0, I]], G^N = [[A_d^N, sum_i A_d^i B_d], [0, I]].
     """
-    n = params.mass.shape[0]
-    if integrator == "exact":
-        phi, gamma = _zoh(*continuous(params), params.dt * substeps)
-    else:
-        a_d, b_d = substep_map(params, integrator)
-        dtype = a_d.dtype
-        g = jnp.block([[a_d, b_d], [jnp.zeros((n, 2 * n), dtype), jnp.eye(n, dtype=dtype)]])
+
+    def composed(params: MSDParams, substeps: int) -> tuple[Array, Array]:
+        n = params.mass.shape[0]
+        zero_u = jnp.zeros((n,), params.mass.dtype)
+        eye_s = jnp.eye(2 * n, dtype=params.mass.dtype)
+        a_d = jax.vmap(lambda s: substep(params, s, zero_u), out_axes=1)(eye_s)
+        zero_s = jnp.zeros((2 * n,), params.mass.dtype)
+        b_d = jax.vmap(lambda e: substep(params, zero_s, e), out_axes=1)(jnp.eye(n, dtype=params.mass.dtype))
+        g = jnp.block([[a_d, b_d], [jnp.zeros((n, 2 * n), a_d.dtype), jnp.eye(n, dtype=a_d.dtype)]])
         gn = jnp.linalg.matrix_power(g, substeps)
-        phi, gamma = gn[: 2 * n, : 2 * n], gn[: 2 * n, 2 * n :]
-    return MSDStep(phi=phi, gamma=gamma, u_min=params.u_min, u_max=params.u_max)
+        return gn[: 2 * n, : 2 * n], gn[: 2 * n, 2 * n :]
+
+    return composed
+
+
+def _exact_composed(params: MSDParams, substeps: int) -> tuple[Array, Array]:
+    return _zoh(*continuous(params), params.dt * substeps)  # the same ZOH over N dt, directly
+
+
+class Integrator(NamedTuple):
+    """An integrator: its substep as formulas, and ``substeps`` of them composed into (Phi, Gamma)."""
+
+    name: str
+    substep: Callable[[MSDParams, Array, Array], Array]
+    composed: Callable[[MSDParams, int], tuple[Array, Array]]
+
+
+SOLVERS = {
+    "verlet": Integrator("verlet", _verlet_substep, _composed_by_linearity(_verlet_substep)),
+    "exact": Integrator("exact", _exact_substep, _exact_composed),
+    "legacy": Integrator("legacy", _legacy_substep, _composed_by_linearity(_legacy_substep)),
+}
+
+
+def _solver(integrator: str | Integrator) -> Integrator:
+    if isinstance(integrator, Integrator):
+        return integrator
+    try:
+        return SOLVERS[integrator]
+    except KeyError:
+        raise ValueError(f"plant.integrator = {integrator!r}: must be one of {', '.join(SOLVERS)}") from None
+
+
+def substep(params: MSDParams, state: Array, u: Array, integrator: str | Integrator) -> Array:
+    """One substep of length dt with control u (already clamped), written as formulas."""
+    return _solver(integrator).substep(params, state, u)
+
+
+def substep_map(params: MSDParams, integrator: str | Integrator) -> tuple[Array, Array]:
+    """(A_d, B_d) with substep(s, u) = A_d s + B_d u."""
+    return _solver(integrator).composed(params, 1)
+
+
+def discretize(params: MSDParams, *, integrator: str | Integrator, substeps: int) -> MSDStep:
+    """Compose ``substeps`` substeps with the control held into one affine map."""
+    phi, gamma = _solver(integrator).composed(params, substeps)
+    return MSDStep(phi=phi, gamma=gamma, u_min=params.u_min, u_max=params.u_max, w_std=params.process_noise_std)
+
+
+# --------------------------------------------------------------------------- one agent step
 
 
 def init(params: MSDParams) -> Array:
     return params.init_state
 
 
-def step(step_params: MSDStep, state: Array, u: Array) -> Array:
-    """One agent step: the control is clamped to [u_min, u_max] and held over all substeps."""
+def step(step_params: MSDStep, state: Array, u: Array, w: Array | None = None) -> Array:
+    """One agent step: the control is clamped to [u_min, u_max] and held over all substeps,
+    plus the process-noise forces ``w_std w`` (not clamped) when ``w`` is given."""
     u = jnp.clip(u, step_params.u_min, step_params.u_max)
+    if w is not None:
+        u = u + step_params.w_std * w
     return linalg.matvec(step_params.phi, state) + linalg.matvec(step_params.gamma, u)
 
 
-def step_loop(params: MSDParams, state: Array, u: Array, *, integrator: str, substeps: int) -> Array:
+def step_loop(params: MSDParams, state: Array, u: Array, *, integrator: str | Integrator, substeps: int) -> Array:
     """The same agent step as an explicit loop of substeps (reference for :func:`step`)."""
     u = jnp.clip(u, params.u_min, params.u_max)
-    return jax.lax.fori_loop(0, substeps, lambda _, s: substep(params, s, u, integrator), state)
+    one = _solver(integrator).substep
+    return jax.lax.fori_loop(0, substeps, lambda _, s: one(params, s, u), state)
 
 
 def positions(state: Array) -> Array:
@@ -181,8 +298,8 @@ def observe(params: MSDParams, state: Array, noise: Array) -> Array:
     return positions(state) + params.obs_noise_std * noise
 
 
-def make_params(cfg, dtype) -> MSDParams:
-    """MSDParams from a :class:`carx_jax.config.PlantConfig`."""
+def make_params(cfg: MSDConfig, dtype) -> MSDParams:
+    """MSDParams from the plant config."""
     arr = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
     return MSDParams(
         mass=arr(cfg.mass),
@@ -193,4 +310,29 @@ def make_params(cfg, dtype) -> MSDParams:
         u_max=arr(cfg.u_max),
         obs_noise_std=arr(cfg.obs_noise_var) ** 0.5,
         init_state=arr(tuple(cfg.init_position) + tuple(cfg.init_velocity)),
+        process_noise_std=arr(cfg.process_noise_var) ** 0.5,
     )
+
+
+def build(cfg: MSDConfig, dtype) -> plants.Plant:
+    """The plant of ``cfg``: the integrator and substep count bound once."""
+    solver, substeps = _solver(cfg.integrator), cfg.substeps
+    signals = cfg.signals()
+    noisy = signals.disturbances > 0
+
+    def step_fn(constants: MSDStep, state: Array, u: Array, w: Array | None) -> Array:
+        return step(constants, state, u, w if noisy else None)
+
+    return plants.Plant(
+        name=NAME,
+        signals=signals,
+        params=make_params(cfg, dtype),
+        prepare=lambda params: discretize(params, integrator=solver, substeps=substeps),
+        init=init,
+        step=step_fn,
+        observe=observe,
+        static=(NAME, solver.name, substeps, cfg.n_masses, noisy),
+    )
+
+
+plants.register(NAME, MSDConfig, build, preset="msd")

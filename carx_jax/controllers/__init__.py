@@ -1,0 +1,100 @@
+"""Controllers: one module each, found by name in a registry.
+
+A controller acts for the whole group of agents of a plant (all outputs at once)
+and is built once, by its module's factory, from its settings and the
+:class:`Context` of the run. It is a pair of pure functions, in the style of
+optax's ``init``/``update`` and blackjax's ``init``/``step``:
+
+* ``init(params, y0) -> state``: the state before the first step, given the first
+  reading ``y0`` (outputs,);
+* ``step(params, state, y, key) -> (state, u, info)``: read ``y`` (outputs,),
+  return the next state, the controls ``u`` (inputs,) to hold until the next
+  reading, and ``info``, a NamedTuple of the controller's own per-step diagnostics
+  (each field an array per output, or any fixed shape), recorded by the engine.
+  ``key`` is a fresh PRNG key per step and episode when ``uses_key`` is set, else None.
+
+``params`` is a pytree of arrays: the numbers a sweep may vary. Everything that
+decides the code (shapes, branches) is bound by the factory, and ``layout`` names
+it: conditions whose controllers have the same name and layout run in one
+compiled program, side by side, with their params stacked (the coupled and the
+uncoupled ARX-EFE agents share one). ``summary_fields`` are the ``info`` fields
+averaged per episode (``mean_<field>``) and per step (with 95% bands).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from typing import Any, Callable, NamedTuple
+
+from carx_jax.plants import Signals
+
+
+class Controller(NamedTuple):
+    name: str
+    init: Callable[[Any, Any], Any]
+    step: Callable[[Any, Any, Any, Any], tuple[Any, Any, Any]]
+    params: Any
+    layout: Any  # hashable
+    summary_fields: tuple[str, ...] = ()
+    uses_key: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class Context:
+    """What a factory may use besides its own settings: the plant's signals, the goal, the run."""
+
+    signals: Signals
+    goal_mean: tuple[float, ...]
+    goal_var: tuple[float, ...]
+    steps: int
+    dtype: str
+    where: str = "condition"  # the config path of the settings, for error messages
+
+
+class Entry(NamedTuple):
+    settings: type  # frozen dataclass of the controller's settings (schema, defaults, checks)
+    factory: Callable[[Any, Context], Controller]
+    section: str | None  # a top-level config section holding the base settings (``agent`` for arx_efe)
+
+
+REGISTRY: dict[str, Entry] = {}
+#: Modules that register the controllers shipped with carx-jax (imported on first use).
+BUILTIN = ("carx_jax.controllers.arx_efe", "carx_jax.controllers.zero", "carx_jax.controllers.constant")
+
+
+def register(name: str, settings: type, factory: Callable[[Any, Context], Controller],
+             section: str | None = None) -> None:
+    """Make a controller available to condition presets as ``controller: <name>``."""
+    REGISTRY[name] = Entry(settings, factory, section)
+
+
+def _load_builtins() -> None:
+    for module in BUILTIN:
+        importlib.import_module(module)
+
+
+def names() -> tuple[str, ...]:
+    _load_builtins()
+    return tuple(REGISTRY)
+
+
+def entry(name: str, where: str = "controller") -> Entry:
+    """The registry entry of ``name``; ConfigError naming the known controllers otherwise."""
+    from carx_jax.checks import ConfigError
+
+    _load_builtins()
+    if name not in REGISTRY:
+        raise ConfigError(where, name, f"must be one of {', '.join(REGISTRY)}")
+    return REGISTRY[name]
+
+
+def build(name: str, settings: Any, context: Context) -> Controller:
+    return entry(name).factory(settings, context)
+
+
+class NoInfo(NamedTuple):
+    """The ``info`` of a controller with no diagnostics of its own."""
+
+
+__all__ = ["BUILTIN", "Context", "Controller", "Entry", "NoInfo", "REGISTRY", "build", "entry", "names", "register"]

@@ -1,0 +1,195 @@
+"""The paper's ARX-EFE agents as one controller: a group of scalar agents, one per output.
+
+Agent i learns an ARX model of output i by exact Normal-Gamma filtering
+(:mod:`carx_jax.agent.belief`) and picks its control by minimising the expected
+free energy over a control grid (:mod:`carx_jax.agent.efe`). Coupled (CARX-EFE)
+agents also keep the other agents' past outputs in their regressors
+(:mod:`carx_jax.agent.memory`). One step, for every agent at once:
+
+  1. ``y`` (y_k) is the reading;
+  2. x = regressor of the memories *before* y_k enters them;
+  3. the surprise of y_k under the belief before the update;
+  4. the Normal-Gamma update with (x, y_k);
+  5. y_k enters the output memory; u_k minimises J over the grid, and the
+     one-step prediction of y_{k+1} and J(u_k) are recorded.
+
+Coupled and uncoupled agents share one program: the program always has the
+coupled regressor layout, and an uncoupled agent's other-agent slots are held at
+exactly 0 by its feature mask (a traced param), so their coefficients keep the
+prior to the bit and every other number is the uncoupled model's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from carx_jax import agent, checks, controllers
+from carx_jax.agent import belief, memory
+from carx_jax.types import Array
+
+NAME = "arx_efe"
+EFE_FORMS = ("paper", "legacy")
+GRID_SEARCHES = ("full", "stationary")
+
+
+@dataclasses.dataclass(frozen=True)
+class EFETerms:
+    """Which terms of the expected free energy (paper's final EFE equation) are on."""
+
+    goal: bool = True
+    variance: bool = True
+    info_gain: bool = True
+    control_prior: bool = True
+
+    def names(self) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(self) if getattr(self, f.name))
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentConfig:
+    """ARX-EFE agents (one per output); ``coupled=True`` is CARX-EFE.
+
+    ``goal_mean``/``goal_var`` are the agents' goal prior; the run's ``agent`` section
+    also holds the task's goal, against which every condition is scored.
+    """
+
+    coupled: bool = True
+    efe_form: str = "paper"
+    memory_y: int = 2
+    memory_u: int = 2
+    memory_other_y: int = 2
+    alpha0: float = 2.0
+    beta0: float = 3.0
+    lambda0: float = 1.0
+    eta: float = 1e-3
+    goal_mean: tuple[float, ...] = (1.0, 2.0)
+    goal_var: tuple[float, ...] = (1.0, 1.0)
+    n_grid: int = 999
+    grid_search: str = "stationary"
+    efe_terms: EFETerms = dataclasses.field(default_factory=EFETerms)
+
+    def __post_init__(self):
+        checks.choice("agent.efe_form", self.efe_form, EFE_FORMS)
+        checks.int_at_least("agent.memory_y", self.memory_y, 0)
+        # The current control must be a regressor, or the EFE could not depend on it.
+        checks.int_at_least("agent.memory_u", self.memory_u, 1)
+        checks.int_at_least("agent.memory_other_y", self.memory_other_y, 0)
+        checks.positive("agent.alpha0", self.alpha0)
+        if not self.alpha0 > 1:
+            # beta/(alpha-1) is the predictive variance scale; it needs alpha > 1.
+            raise checks.ConfigError("agent.alpha0", self.alpha0, "must be > 1 (the EFE uses beta/(alpha-1))")
+        checks.positive("agent.beta0", self.beta0)
+        checks.positive("agent.lambda0", self.lambda0)
+        checks.nonneg("agent.eta", self.eta)
+        checks.each("agent.goal_mean", self.goal_mean, checks.finite)
+        checks.each("agent.goal_var", self.goal_var, checks.positive)
+        checks.int_at_least("agent.n_grid", self.n_grid, 2)
+        checks.choice("agent.grid_search", self.grid_search, GRID_SEARCHES)
+        if not self.efe_terms.names():
+            raise checks.ConfigError(
+                "agent.efe_terms",
+                dataclasses.asdict(self.efe_terms),
+                "must turn on at least one term (with none, every control has the same EFE and the agent always "
+                "takes u_min)",
+            )
+
+
+class Params(NamedTuple):
+    """Traced settings: the agents' numbers, the surprise's normaliser table and the feature mask.
+
+    ``log_norm[k]`` is ln Gamma(alpha_k + 1/2) - ln Gamma(alpha_k) with alpha_k = alpha0 + k/2,
+    the filter's alpha when scoring reading k + 1 (the same in every episode; a host
+    table keeps the surprise free of XLA's lgamma round-off). ``features`` (agents, D)
+    bool: the regressor slots an agent uses; the others are held at exactly 0.
+    """
+
+    agent: agent.AgentParams
+    log_norm: Array  # (steps,)
+    features: Array  # (agents, D)
+
+
+class State(NamedTuple):
+    beliefs: belief.NormalGamma  # stacked over agents
+    mem: memory.Memory
+    k: Array  # int32: readings taken so far (indexes log_norm)
+
+
+class Info(NamedTuple):
+    """Per step and agent: the one-step prediction of the next reading, the surprise of this
+    one, and the expected free energy of the chosen control."""
+
+    pred_mean: Array  # mu' x(u_k), the updated belief
+    pred_var: Array  # beta/(alpha-1) (x(u_k)' Lambda^-1 x(u_k) + 1)
+    surprise: Array  # -log Student-t(y_k) under the belief before the update
+    efe: Array  # J(u_k)
+
+
+def spec_of(settings: AgentConfig, n_agents: int, u_limits: tuple[float, float], *, coupled: bool) -> agent.AgentSpec:
+    """The static spec of an agent group with the given regressor layout."""
+    mem = memory.MemorySpec(n_agents=n_agents, memory_y=settings.memory_y, memory_u=settings.memory_u,
+                            memory_other_y=settings.memory_other_y, coupled=coupled)
+    return agent.AgentSpec(memory=mem, n_grid=settings.n_grid, efe_form=settings.efe_form,
+                           terms=settings.efe_terms.names(), grid_search=settings.grid_search, u_limits=u_limits)
+
+
+def feature_mask(settings: AgentConfig, n_agents: int) -> np.ndarray:
+    """(agents, D) bool over the coupled layout: the slots an agent of ``settings`` uses."""
+    layout = spec_of(settings, n_agents, (-1.0, 1.0), coupled=True).memory
+    return np.ones((layout.n_agents, layout.dim), bool) if settings.coupled else layout.own_features()
+
+
+def _limits(ctx: controllers.Context) -> tuple[float, float]:
+    sig = ctx.signals
+    passive = [i for i, d in enumerate(sig.drives) if d is None]
+    if passive:
+        raise checks.ConfigError(ctx.where, NAME, f"outputs {passive} have no motor: the {NAME} controller needs one "
+                                 "input per output (passive agents are not supported yet)")
+    if list(sig.drives) != list(range(sig.n_outputs)) or sig.n_inputs != sig.n_outputs:
+        raise checks.ConfigError(ctx.where, NAME, "needs agent i to drive input i (one input per output)")
+    if len(set(sig.u_min)) != 1 or len(set(sig.u_max)) != 1:
+        raise checks.ConfigError(ctx.where, NAME, "needs the same control limits on every input (one grid)")
+    return float(sig.u_min[0]), float(sig.u_max[0])
+
+
+def build(settings: AgentConfig, ctx: controllers.Context) -> controllers.Controller:
+    """The controller of ``settings`` for the plant and run of ``ctx``."""
+    n = ctx.signals.n_outputs
+    checks.length("agent.goal_mean", settings.goal_mean, n, f"agent ({n}, one per plant output)")
+    checks.length("agent.goal_var", settings.goal_var, n, f"agent ({n}, one per plant output)")
+    spec = spec_of(settings, n, _limits(ctx), coupled=True)
+    mspec = spec.memory
+    dtype = jnp.dtype(ctx.dtype)
+    table = [belief.student_t_log_norm(settings.alpha0 + 0.5 * k) for k in range(ctx.steps)]
+    params = Params(
+        agent=agent.make_params(settings, dtype),
+        log_norm=jnp.asarray(np.asarray(table), dtype=dtype),
+        features=jnp.asarray(feature_mask(settings, n)),
+    )
+
+    def init(params: Params, y0: Array) -> State:
+        return State(beliefs=agent.init(spec, params.agent), mem=memory.init(mspec, y0.dtype),
+                     k=jnp.zeros((), jnp.int32))
+
+    def regressors(params: Params, mem: memory.Memory) -> Array:
+        x = memory.regressors(mspec, mem)
+        return jnp.where(params.features, x, jnp.zeros_like(x))
+
+    def step(params: Params, state: State, y: Array, key=None) -> tuple[State, Array, Info]:
+        zeros = jnp.zeros_like(y)
+        x = regressors(params, state.mem)
+        beliefs, surprise = agent.update(state.beliefs, x, y, params.log_norm[state.k])
+        yhist = memory.push(state.mem.yhist, y)
+        x0 = regressors(params, memory.Memory(yhist, memory.push(state.mem.uhist, zeros)))
+        u, act = agent.act(spec, params.agent, beliefs, x0)
+        nxt = State(beliefs=beliefs, mem=memory.Memory(yhist, memory.push(state.mem.uhist, u)), k=state.k + 1)
+        return nxt, u, Info(pred_mean=act.pred_mean, pred_var=act.pred_var, surprise=surprise, efe=act.efe)
+
+    return controllers.Controller(name=NAME, init=init, step=step, params=params, layout=(spec, ctx.steps, ctx.dtype),
+                                  summary_fields=("surprise",))
+
+
+controllers.register(NAME, AgentConfig, build, section="agent")
