@@ -1,0 +1,93 @@
+"""Conditions as program groups: which conditions share one compiled program, and their params.
+
+Conditions whose controllers have the same name and layout run in one program,
+side by side: lane ``e * C + c`` of a batch is episode ``e`` under the group's
+condition ``c``. Their params are merged leaf by leaf: a leaf equal in every
+condition (and every sweep job) stays shared, the others are stacked on a
+leading condition axis and become per-lane (the coupled and uncoupled ARX-EFE
+agents differ only in their feature mask). Groups of other layouts get a
+program each; every group runs on the same per-episode noise.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from carx_jax import controllers
+from carx_jax.config import ExperimentConfig
+
+
+class Group(NamedTuple):
+    names: tuple[str, ...]  # its conditions, in the run's order
+    controller: controllers.Controller  # the first condition's (its functions serve the group)
+    params: Any  # merged params (a leading jobs axis for a vectorised sweep)
+    stacked: tuple[bool, ...]  # per leaf of params: one row per condition (True) or shared (False)
+
+    @property
+    def size(self) -> int:
+        return len(self.names)
+
+    @property
+    def axes(self) -> Any:
+        """The vmap axes of the per-lane params: 0 for a per-condition leaf, None for a shared one."""
+        treedef = jax.tree.structure(self.controller.params)
+        return jax.tree.unflatten(treedef, [0 if s else None for s in self.stacked])
+
+    @property
+    def key(self) -> Any:
+        """Everything about the group that decides its compiled program."""
+        return (self.names, self.controller.name, self.controller.layout, self.controller.summary_fields,
+                self.controller.uses_key, self.stacked)
+
+
+def build_controllers(cfg: ExperimentConfig) -> dict[str, controllers.Controller]:
+    """Every condition's controller, built for ``cfg``'s plant (host-side; nothing compiled)."""
+    return {c.name: controllers.build(c.controller, cfg.settings(c.name), cfg.context(c.name)) for c in cfg.conditions}
+
+
+def _same(leaves: list) -> bool:
+    first = np.asarray(leaves[0])
+    return all(np.asarray(x).dtype == first.dtype and np.array_equal(np.asarray(x), first) for x in leaves[1:])
+
+
+def make_groups(cfgs: list[ExperimentConfig]) -> list[Group]:
+    """The program groups of a run (``cfgs``: one config, or the jobs of a vectorised sweep,
+    which share conditions and layouts; then the params get a leading jobs axis)."""
+    built = [build_controllers(cfg) for cfg in cfgs]
+    order: dict[Any, list[str]] = {}
+    for name, ctrl in built[0].items():
+        order.setdefault((ctrl.name, ctrl.layout), []).append(name)
+    groups = []
+    for names in order.values():
+        per_job = [[b[n].params for n in names] for b in built]  # [job][condition] -> params pytree
+        treedef = jax.tree.structure(per_job[0][0])
+        flat = [[jax.tree.leaves(p) for p in job] for job in per_job]  # [job][condition][leaf]
+        n_leaves = len(flat[0][0])
+        shared = [all(_same([flat[j][c][k] for c in range(len(names))]) for j in range(len(cfgs)))
+                  for k in range(n_leaves)]
+
+        def merged(job: int):
+            leaves = [jnp.asarray(flat[job][0][k]) if shared[k] else jnp.stack([jnp.asarray(flat[job][c][k])
+                                                                                for c in range(len(names))])
+                      for k in range(n_leaves)]
+            return jax.tree.unflatten(treedef, leaves)
+
+        params = merged(0) if len(cfgs) == 1 else jax.tree.map(lambda *xs: jnp.stack(xs), *[merged(j)
+                                                                                           for j in range(len(cfgs))])
+        groups.append(Group(tuple(names), built[0][names[0]], params, tuple(not s for s in shared)))
+    return groups
+
+
+def per_lane(params: Any, stacked: tuple[bool, ...], episodes: int) -> Any:
+    """The group's params for a batch of ``episodes``: per-condition leaves tiled to one row per
+    lane (lane e * C + c gets condition c's row), shared leaves unchanged."""
+    leaves, treedef = jax.tree.flatten(params)
+    tiled = [jnp.tile(x, (episodes,) + (1,) * (x.ndim - 1)) if s else x for x, s in zip(leaves, stacked)]
+    return jax.tree.unflatten(treedef, tiled)
+
+
+__all__ = ["Group", "build_controllers", "make_groups", "per_lane"]

@@ -1,0 +1,166 @@
+"""The compiled programs that run a chunk: the plant constants, the noise, and one time scan per group.
+
+* ``prepare(plant params) -> constants``: once per run;
+* ``noise(seed, ids) -> Noise``: episode e's observation noise from
+  ``fold_in(key(seed), e)`` (and its disturbances and controller keys, when the
+  plant or a controller needs them), time-major;
+* ``runs[g](plant params, constants, controller params, goal, noise, settle_tol,
+  acc, n_real) -> ChunkOutput``: every condition of group g on every episode,
+  side by side (lane e * C + c), one scan over time that also keeps each
+  episode's :class:`~carx_jax.engine.tally.Tally`, then the episode-ordered
+  per-step sums on the device (:func:`~carx_jax.engine.tally.fold_steps`) and
+  the first lanes' full trajectories (the kept episodes).
+
+Separate programs compile side by side (:func:`compile_programs`); nothing but
+the episode ids crosses to the device. With ``jobs > 0`` (a vectorised sweep)
+every input but the noise carries a leading axis of that many sweep values.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from carx_jax import plants
+from carx_jax.engine import tally as tl
+from carx_jax.engine.groups import Group, per_lane
+from carx_jax.episode import (Goal, Step, batched_functions, controller_keys_traced, draw_disturbances_traced,
+                              draw_noise_traced, scan_steps)
+
+
+class Noise(NamedTuple):
+    obs: Any  # (steps + 1, episodes, outputs)
+    w: Any = None  # (steps, episodes, disturbances), or None
+    keys: Any = None  # (steps, episodes) PRNG keys, or None
+
+
+class ChunkOutput(NamedTuple):
+    """What a group's program sends back, per lane (lane e * C + c: episode e under condition c)."""
+
+    tally: tl.Tally  # (lanes, ...)
+    final_z: Any  # (lanes, outputs) true outputs after the last step
+    final_u: Any  # (lanes, inputs) the last controls
+    acc: dict  # field -> (s1, s2) (conditions, steps, width): the run's per-step sums after this chunk
+    kept: Step  # (steps, kept lanes, ...): the first lanes' trajectories
+
+
+class Programs(NamedTuple):
+    prepare: Any
+    noise: Any
+    runs: tuple
+
+
+def _noise_fn(steps: int, n_out: int, n_w: int, keys: bool, dtype):
+    def noise(seed, ids):
+        obs = jnp.moveaxis(draw_noise_traced(seed, ids, steps, n_out), 1, 0).astype(dtype)
+        w = jnp.moveaxis(draw_disturbances_traced(seed, ids, steps, n_w), 1, 0).astype(dtype) if n_w else None
+        k = jnp.moveaxis(controller_keys_traced(seed, ids, steps), 1, 0) if keys else None
+        return Noise(obs, w, k)
+
+    return noise
+
+
+def _run_fn(plant: plants.Plant, group: Group, steps: int, keep: int):
+    fns = batched_functions(plant, group.controller, group.axes)
+    fields = tl.step_fields(group.controller.summary_fields)
+    summary = group.controller.summary_fields
+    n_cond = group.size
+    tally_step = jax.vmap(lambda t, out, g, tol: tl.tally_step(t, out, g, tol, summary), in_axes=(0, 0, None, None))
+
+    def run(pp, constants, cp, goal: Goal, noise: Noise, settle_tol, acc, n_real):
+        episodes = noise.obs.shape[1]
+        lanes = lambda a: None if a is None else jnp.repeat(a, n_cond, axis=1)  # noqa: E731
+        obs, w, keys = lanes(noise.obs), lanes(noise.w), lanes(noise.keys)
+        cp = per_lane(cp, group.stacked, episodes)
+        carry = fns.start(pp, cp, obs[0])
+        shapes = jax.eval_shape(lambda c: fns.step(pp, constants, cp, goal, c, obs[1], None if w is None else w[0],
+                                                   None if keys is None else keys[0])[1], carry)
+        start = tl.tally_start(shapes, summary)
+        _, tallies, out = scan_steps(fns, pp, constants, cp, goal, carry, obs[1:], w, keys,
+                                     lambda t, o: tally_step(t, o, goal.mean, settle_tol), start)
+        episode = jnp.arange(episodes * n_cond) // n_cond
+        valid = (episode < n_real) & tallies.finite
+        acc = tl.fold_steps(acc, {k: f(out) for k, f in fields.items()}, valid, n_cond)
+        kept = jax.tree.map(lambda f: f[:, : keep * n_cond], out)
+        return ChunkOutput(tallies, out.z[-1], out.u[-1], acc, kept)
+
+    return run
+
+
+def program_functions(plant: plants.Plant, groups: list[Group], steps: int, dtype: str, keep: int, jobs: int,
+                      n_devices: int) -> Programs:
+    """The jitted (not yet compiled) programs of a run; see the module docstring."""
+    sig = plant.signals
+    uses_key = any(g.controller.uses_key for g in groups)
+    prepare = plant.prepare
+    runs = [_run_fn(plant, g, steps, keep) for g in groups]
+    noise = _noise_fn(steps, sig.n_outputs, sig.disturbances, uses_key, dtype)
+    if jobs:
+        prepare = jax.vmap(prepare)
+        runs = [jax.vmap(r, in_axes=(0, 0, 0, 0, None, 0, 0, None)) for r in runs]
+    if n_devices == 1:
+        return Programs(jax.jit(prepare), jax.jit(noise), tuple(jax.jit(r) for r in runs))
+    mesh = jax.sharding.Mesh(np.asarray(jax.local_devices()[:n_devices]), ("episodes",))
+    shard = lambda *axes: jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(*axes))  # noqa: E731
+    lead = [None] * (1 if jobs else 0)
+    lane = shard(*lead, "episodes")
+    out = ChunkOutput(tally=lane, final_z=lane, final_u=lane, acc=shard(), kept=shard())
+    return Programs(
+        prepare=jax.jit(prepare, out_shardings=shard()),  # replicated
+        noise=jax.jit(noise, out_shardings=shard(None, "episodes")),
+        runs=tuple(jax.jit(r, out_shardings=out) for r in runs),
+    )
+
+
+_COMPILED: dict = {}  # the most recent compiled programs, oldest first
+_KEEP_COMPILED = 16
+
+
+def compile_programs(plant: plants.Plant, groups: list[Group], steps: int, dtype: str, keep: int, jobs: int,
+                     n_devices: int, batch: int, inputs: tuple) -> Programs:
+    """The programs of :func:`program_functions` compiled for chunks of ``batch`` episodes.
+
+    ``inputs`` = (plant params, goal, settle_tol, [accumulator per group]) as the run will
+    pass them. ``prepare`` and ``noise`` compile in a background thread while the runs are
+    traced (tracing is Python on one core, XLA compiles on all of them), and each run
+    compiles as soon as it is traced. On the CPU the noise compiles at XLA's optimisation
+    level 1: half the compile time, the same bits (tested against
+    :func:`carx_jax.episode.episode_noise`). The last few compiled programs are kept, so a
+    process that alternates between configs does not recompile.
+    """
+    pp, goal, tol, accs = inputs
+    shapes = tuple((np.shape(a), str(jnp.asarray(a).dtype)) for a in jax.tree.leaves((pp, goal, tol, accs,
+                                                                                         [g.params for g in groups])))
+    key = (plant.static, tuple(g.key for g in groups), steps, dtype, keep, jobs, n_devices, batch, shapes)
+    if key not in _COMPILED:
+        prog = program_functions(plant, groups, steps, dtype, keep, jobs, n_devices)
+        seed = jax.ShapeDtypeStruct((), jnp.uint32)
+        ids = jax.ShapeDtypeStruct((batch,), jnp.uint32)
+        n_real = jax.ShapeDtypeStruct((), jnp.int32)
+        with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
+            prepare_low = prog.prepare.lower(pp)
+            prepare = pool.submit(prepare_low.compile)
+            noise_low = prog.noise.lower(seed, ids)
+            quick = {"xla_backend_optimization_level": 1} if jax.default_backend() == "cpu" else None
+            noise = pool.submit(noise_low.compile, quick)
+            runs = []
+            for g, run, acc in zip(groups, prog.runs, accs):
+                low = run.lower(pp, prepare_low.out_info, g.params, goal, noise_low.out_info, tol, acc, n_real)
+                runs.append(low.compile() if len(groups) == 1 else pool.submit(low.compile))
+            runs = [r if not isinstance(r, concurrent.futures.Future) else r.result() for r in runs]
+            _COMPILED[key] = Programs(prepare.result(), noise.result(), tuple(runs))
+        while len(_COMPILED) > _KEEP_COMPILED:
+            _COMPILED.pop(next(iter(_COMPILED)))
+    return _COMPILED[key]
+
+
+def clear_compiled() -> None:
+    """Forget the compiled chunk programs: the next run compiles (or loads the cache) again."""
+    _COMPILED.clear()
+
+
+__all__ = ["ChunkOutput", "Noise", "Programs", "clear_compiled", "compile_programs", "program_functions"]

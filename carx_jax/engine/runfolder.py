@@ -1,0 +1,165 @@
+"""Run folders: what a folder's numbers depend on, chunk files, and the one owner of a run's folders.
+
+Every completed chunk is written atomically to ``chunks/chunk_<i>.npz`` (per
+condition: its summaries, its kept trajectories and the per-step sums after
+it); a run on the same folder loads the complete chunks and continues, and ends
+with the same numbers as an uninterrupted run. ``mc_config.json`` records the
+config entries that decide the numbers (:func:`fingerprint`); a folder holding
+another config is refused. :func:`session` is the one place that takes a run's
+folders: the lock (a second process is refused), the stop-at-safe-points signal
+handling, the config claim and the cleanup of temporaries an interrupted run
+left.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import pathlib
+from typing import Any
+
+import numpy as np
+
+from carx_jax import io
+from carx_jax.config import ExperimentConfig, to_dict
+
+log = logging.getLogger("carx_jax.montecarlo")
+
+RunFolderError = io.RunFolderError  # the run folder cannot be used: mismatch, unreadable, busy, unwritable
+
+# Config entries that do not change any number of a run (a resumed run may differ in them).
+_NOT_IN_FINGERPRINT = {
+    "output",
+    ("mc", "progress"),
+    ("mc", "log_every_s"),
+    ("mc", "shard"),
+    ("mc", "compile_cache"),
+    ("mc", "vectorize_sweep"),
+}
+# ...and, beyond those, the ones that do not change any result file (summary.json holds the rest).
+_EXECUTION_ONLY = _NOT_IN_FINGERPRINT | {("mc", "chunk_size")}
+
+
+def _without(cfg: ExperimentConfig, keys) -> dict[str, Any]:
+    data = to_dict(cfg)
+    for key in keys:
+        if isinstance(key, tuple):
+            data[key[0]].pop(key[1], None)
+        else:
+            data.pop(key, None)
+    return data
+
+
+def fingerprint(cfg: ExperimentConfig) -> dict[str, Any]:
+    """The part of a config that decides a run's numbers and its chunk files, and the
+    engine version that computed them (chunks of another version are not mixed in)."""
+    import carx_jax
+
+    return {**_without(cfg, _NOT_IN_FINGERPRINT), "engine_version": carx_jax.__version__}
+
+
+def result_config(cfg: ExperimentConfig) -> dict[str, Any]:
+    """The config entries that decide a run's results (summary.json's ``config``).
+
+    Chunk size, sharding, progress, caching and output choices are left out: they
+    change how a run executes, never its numbers, so the same experiment gives the
+    same summary.json bytes however it was run (they are in run_info.json).
+    """
+    return _without(cfg, _EXECUTION_ONLY)
+
+
+def execution_config(cfg: ExperimentConfig) -> dict[str, Any]:
+    """The entries :func:`result_config` leaves out."""
+    full = to_dict(cfg)
+    out: dict[str, Any] = {}
+    for key in sorted(_EXECUTION_ONLY, key=str):
+        if isinstance(key, tuple):
+            out.setdefault(key[0], {})[key[1]] = full[key[0]][key[1]]
+        else:
+            out[key] = full[key]
+    return out
+
+
+def diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """``key (folder: a, now: b)`` for every leaf where two nested configs differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += diff_keys(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else k)
+        return out
+    return [] if a == b else [f"{prefix} (folder: {a!r}, now: {b!r})"]
+
+
+def check_folder(run_dir: pathlib.Path, cfg: ExperimentConfig) -> None:
+    """Refuse a folder that holds a run of another config (nothing is written)."""
+    path = pathlib.Path(run_dir) / "mc_config.json"
+    if not path.exists():
+        return
+    try:
+        have = json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        raise RunFolderError(f"{path} is unreadable ({err}); use a new folder") from None
+    diff = diff_keys(have, fingerprint(cfg))
+    if diff:
+        raise RunFolderError(
+            f"{run_dir} holds a run with another config; refusing to mix results. Differs in: "
+            + "; ".join(diff)
+            + ". Use a new folder (hydra.run.dir=...) or the folder's settings."
+        )
+
+
+def claim_folder(run_dir: pathlib.Path, cfg: ExperimentConfig) -> None:
+    """Record the config in a new run folder, or check it against the recorded one."""
+    run_dir = pathlib.Path(run_dir)
+    check_folder(run_dir, cfg)
+    if not (run_dir / "mc_config.json").exists():
+        io.write_json(run_dir / "mc_config.json", fingerprint(cfg))
+
+
+def chunk_path(run_dir: pathlib.Path, index: int) -> pathlib.Path:
+    return pathlib.Path(run_dir) / "chunks" / f"chunk_{index:06d}.npz"
+
+
+def load_chunk(path: pathlib.Path) -> dict[str, np.ndarray] | None:
+    """A saved chunk's arrays, or None (and a warning) when the file is unreadable."""
+    try:
+        with np.load(path) as data:
+            return {k: data[k] for k in data.files}
+    except (OSError, ValueError, EOFError, KeyError):
+        log.warning("chunk file %s is unreadable; it will be run again", path)
+        return None
+
+
+def completed_chunks(run_dir, n_chunks: int) -> int:
+    """How many chunks, in order from the first, the folder holds."""
+    if run_dir is None:
+        return 0
+    done = 0
+    while done < n_chunks and chunk_path(run_dir, done).exists():
+        done += 1
+    return done
+
+
+@contextlib.contextmanager
+def session(folders, cfgs=None):
+    """Own a run's folders for the block: lock each (a second process is refused), stop at safe
+    points on SIGINT/SIGTERM, and with ``cfgs`` claim each folder for its config and remove the
+    temporaries an interrupted run left. Taken once, by the entry point (nested blocks of the
+    same process are part of the outer one)."""
+    folders = [pathlib.Path(f) for f in folders if f is not None]
+    with contextlib.ExitStack() as stack:
+        for d in folders:
+            stack.enter_context(io.folder_lock(d))
+        stack.enter_context(io.stop_at_safe_points())
+        if cfgs is not None:
+            for d, cfg in zip(folders, cfgs):
+                claim_folder(d, cfg)
+                stale = io.remove_stale_temporaries(d) + io.remove_stale_temporaries(d / "chunks")
+                if stale:
+                    log.info("removed %d partial file(s) an interrupted run left in %s", stale, d)
+        yield
+
+
+__all__ = ["RunFolderError", "check_folder", "chunk_path", "claim_folder", "completed_chunks", "diff_keys",
+           "execution_config", "fingerprint", "load_chunk", "result_config", "session"]
