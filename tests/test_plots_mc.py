@@ -1,165 +1,262 @@
-"""Monte Carlo figures: per-step bands from summary.json and per-episode paired differences."""
+"""Monte Carlo figures: per-step bands from a Summary, and per-episode paired differences."""
 
-import copy
-import json
+import dataclasses
 
 import matplotlib
 import numpy as np
 import pytest
 
-from carx_jax.plots import mc_band_figures, paired_difference_figure
+from carx_jax.plots import bands as bands_mod
+from carx_jax.plots import condition_colors, mc_band_figures, paired_difference_figures, save_figure
+from carx_jax.summary import AgentSummary, ConditionSummary, Curve, MeanCI, Summary, SummaryError, Task
 
-T, A = 30, 2
-FIELDS = ("surprise", "goal_nll", "position", "control")
-BAND_ARGS = dict(step_seconds=0.5, goal_mean=(1.0, -0.5), goal_var=(0.04, 0.09), u_limits=(-1.0, 1.0))
+T = 30
+TASK = Task(outputs=("theta 1", "theta 2", "cart x"), inputs=("torque A", "torque B"), drives=(0, None, 1),
+            u_min=(-2.0, -1.0), u_max=(2.0, 1.0), step_seconds=0.5, goal_mean=(1.0, 0.0, -1.0),
+            goal_var=(0.04, 0.09, 0.16))
+A = len(TASK.outputs)
+# name -> (controller, episodes, diverged, fields beyond goal_nll/position/control)
+CONDS = {
+    "coupled_eta_2": ("arx_efe", 500, 0, ("surprise", "efe")),
+    "uncoupled_eta_2": ("arx_efe", 500, 3, ("surprise",)),
+    "zero_control": ("zero", 500, 0, ()),
+    "const_u_0.5": ("constant", 480, 1, ()),
+}
+BAND_FILES = ["mc_surprise.png", "mc_goal_alignment.png", "mc_position.png", "mc_control.png", "mc_efe.png"]
 
 
-def _curve(rng, level, decay, spread):
-    """A (T, A) mean curve with a symmetric band that narrows over time, as nested lists."""
+def curve(rng, width, level):
+    """A (T, width) mean with a symmetric band that narrows over time."""
     t = np.arange(1, T + 1)[:, None]
-    mean = level[None, :] + (3.0 - level[None, :]) * np.exp(-t / decay) + 0.05 * rng.standard_normal((T, A))
-    half = spread / np.sqrt(t) * np.ones((1, A))
-    return {"mean": mean.tolist(), "ci95_lo": (mean - half).tolist(), "ci95_hi": (mean + half).tolist()}
+    mean = level + 2.0 * np.exp(-t / 5.0) + 0.05 * rng.standard_normal((T, width))
+    half = 0.3 / np.sqrt(t) * np.ones((1, width))
+    return Curve(mean, mean - half, mean + half)
 
 
-def fake_summary(rng):
+def fake_summary(rng, task=TASK):
     conds = {}
-    for name, decay, episodes, diverged in (("coupled", 4.0, 10000, 0), ("uncoupled", 8.0, 10000, 3)):
-        per_step = {
-            "surprise": _curve(rng, np.array([0.5, 0.8]), decay, 0.3),
-            "goal_nll": _curve(rng, np.array([0.2, 0.1]), decay, 0.2),
-            "position": _curve(rng, np.array([1.0, -0.5]), decay, 0.2),
-            "control": _curve(rng, np.array([0.1, -0.2]), decay, 0.1),
-        }
-        conds[name] = {"episodes": episodes, "diverged": diverged, "per_step": per_step}
-    # Undefined values in every shape the JSON can take.
-    ps = conds["coupled"]["per_step"]
-    ps["surprise"]["mean"][0][0] = None  # one entry
-    ps["surprise"]["ci95_lo"][0] = None  # a whole row
-    for k in range(10, 30):  # a gap with one lone defined point (k = 13) in the middle
-        if k != 13:
-            ps["goal_nll"]["mean"][k][1] = None
-    ps["position"]["ci95_hi"] = None  # a whole curve: no band at all
-    conds["uncoupled"]["per_step"]["control"]["ci95_lo"] = [None] * T  # every row undefined
-    return {"conditions": conds}
+    for i, (name, (controller, episodes, diverged, extra)) in enumerate(CONDS.items()):
+        per_step = {f: curve(rng, A, i) for f in ("goal_nll", "position") + extra}
+        per_step["control"] = curve(rng, len(task.inputs) if task else A, 0.1 * i)
+        agents = tuple(AgentSummary(a, {"mean_goal_nll": MeanCI(1.0, 0.1, (0.8, 1.2), episodes - diverged)})
+                       for a in range(A))
+        conds[name] = ConditionSummary(controller, episodes, diverged, agents, per_step)
+    return Summary({}, conds, reference="coupled_eta_2", task=task)
 
 
-def fake_episodes(rng, episodes=200):
-    first = {m: np.abs(rng.standard_normal((episodes, A))) for m in ("mean_surprise", "mean_goal_nll", "final_error")}
-    second = {m: v + 0.3 + 0.5 * rng.standard_normal(v.shape) for m, v in first.items()}
-    first["finite"] = np.ones(episodes, bool)
-    second["finite"] = np.ones(episodes, bool)
-    second["finite"][5] = False  # a diverged episode: its values must not count
-    second["mean_surprise"][5] = np.inf
-    return first, second
+def capture(monkeypatch):
+    figs = {}
+
+    def record(fig, path):
+        figs[path.stem] = fig
+        return save_figure(fig, path)
+
+    monkeypatch.setattr(bands_mod, "save_figure", record)
+    return figs
 
 
-def test_band_figures_written(tmp_path, rng):
-    summary = json.loads(json.dumps(fake_summary(rng)))  # exactly what summary.json gives back
-    paths = mc_band_figures(summary, **BAND_ARGS, outdir=tmp_path / "figs")
-    names = ["mc_surprise.png", "mc_goal_alignment.png", "mc_position.png", "mc_control.png"]
-    assert [p.name for p in paths] == names
-    assert all(p.stat().st_size > 10_000 for p in paths)
-    assert sorted(q.name for q in (tmp_path / "figs").iterdir()) == sorted(names)  # no temporaries left
+def test_band_files_and_panels(tmp_path, rng, monkeypatch):
+    summary = fake_summary(rng)
+    figs = capture(monkeypatch)
+    paths = mc_band_figures(summary, outdir=tmp_path / "figs", dpi=40)
+    assert [p.name for p in paths] == BAND_FILES
+    assert all(p.stat().st_size > 5000 for p in paths)
+    assert sorted(q.name for q in (tmp_path / "figs").iterdir()) == sorted(BAND_FILES)  # no temporaries left
+    t = (np.arange(T) + 1) * TASK.step_seconds
+    colors = condition_colors(list(CONDS))
+
+    def mean_lines(ax):
+        return {ln.get_color(): ln for ln in ax.lines if len(ln.get_xdata()) == T}
+
+    for stem, field in (("mc_control", "control"), ("mc_position", "position"), ("mc_surprise", "surprise")):
+        axes = figs[stem].axes
+        assert len(axes) == A
+        for a, ax in enumerate(axes):
+            col = TASK.drives[a] if field == "control" else a
+            lines = mean_lines(ax)
+            if col is None:
+                assert lines == {} and "passive" in ax.texts[0].get_text()
+                continue
+            have = [n for n, c in summary.conditions.items() if field in c.per_step]
+            assert set(lines) == {colors[n] for n in have}  # every condition with the field, and no other
+            for n in have:
+                want = summary.conditions[n].per_step[field].mean[:, col]
+                np.testing.assert_array_equal(lines[colors[n]].get_xdata(), t)
+                np.testing.assert_array_equal(lines[colors[n]].get_ydata(), want)
+            flat = [np.asarray(ln.get_ydata()) for ln in ax.lines if len(ln.get_xdata()) == 2]
+            if field == "position":
+                assert any(np.all(y == TASK.goal_mean[a]) for y in flat)
+            if field == "control":
+                for v in (TASK.u_min[col], TASK.u_max[col]):
+                    assert any(np.all(y == v) for y in flat)
 
 
-def test_band_figures_text(tmp_path, rng):
+def test_band_texts_name_the_task_and_conditions(tmp_path, rng):
     with matplotlib.rc_context({"svg.fonttype": "none"}):  # keep text as text
-        paths = mc_band_figures(fake_summary(rng), **BAND_ARGS, outdir=tmp_path, fmt="svg")
+        paths = mc_band_figures(fake_summary(rng), outdir=tmp_path, fmt="svg")
     svg = {p.stem: p.read_text() for p in paths}
     for text in svg.values():
-        assert "coupled (10000 episodes, 0 diverged)" in text
-        assert "uncoupled (10000 episodes, 3 diverged)" in text
-        assert "time [s]" in text
-    assert "Surprise" in svg["mc_surprise"] and "mean and 95% CI over episodes" in svg["mc_surprise"]
-    assert "goal prior mean" in svg["mc_position"]
-    assert "control limits" in svg["mc_control"]
+        assert "mass" not in text and "time [s]" in text and "mean and 95% CI over episodes" in text
+        for a, out in enumerate(TASK.outputs):
+            assert f"agent {a + 1} ({out})" in text
+    for name, (controller, episodes, diverged, extra) in CONDS.items():
+        label = f"{name} ({controller}, {episodes} episodes, {diverged} diverged)"
+        for stem in ("mc_goal_alignment", "mc_position", "mc_control"):
+            assert label in svg[stem]
+        assert (label in svg["mc_surprise"]) == ("surprise" in extra)
+        assert (label in svg["mc_efe"]) == ("efe" in extra)
+    assert "Surprise" in svg["mc_surprise"] and "goal prior mean" in svg["mc_position"]
+    assert "agent 1 (theta 1): torque A" in svg["mc_control"] and "agent 3 (cart x): torque B" in svg["mc_control"]
+    assert "agent 2 is passive" in svg["mc_control"] and "input limits" in svg["mc_control"]
 
 
-def test_band_figures_survive_undefined_and_extra_conditions(tmp_path, rng):
+def test_band_figures_from_json_and_without_task(tmp_path, rng):
     summary = fake_summary(rng)
-    blank = copy.deepcopy(summary["conditions"]["coupled"])
-    for field in FIELDS:
-        blank["per_step"][field] = {"mean": None, "ci95_lo": None, "ci95_hi": None}
-    summary["conditions"]["ablation"] = blank
-    summary["conditions"]["short"] = {"episodes": 1, "diverged": 0, "per_step": {
-        f: {"mean": [[0.0, 1.0]] * 5, "ci95_lo": [[None, None]] * 5, "ci95_hi": [[None, None]] * 5} for f in FIELDS}}
-    paths = mc_band_figures(summary, **BAND_ARGS, outdir=tmp_path, fmt="pdf", dpi=72)
-    assert all(p.suffix == ".pdf" and p.stat().st_size > 5000 for p in paths)
+    paths = mc_band_figures(summary.to_json(), outdir=tmp_path / "json", dpi=30)  # summary.json's mapping
+    assert [p.name for p in paths] == BAND_FILES
+    old = fake_summary(rng, task=None)  # format 1: no task
+    with matplotlib.rc_context({"svg.fonttype": "none"}):
+        paths = mc_band_figures(old, outdir=tmp_path / "old", fmt="svg")
+    text = paths[BAND_FILES.index("mc_control.png")].read_text()
+    assert "agent 3 (output 3): input 3" in text and ">step<" in text and "time [s]" not in text
 
 
-def _bad_summary(rng, edit):
-    s = fake_summary(rng)
-    edit(s["conditions"])
-    return s
+def test_band_figures_survive_undefined_values(tmp_path, rng):
+    summary = fake_summary(rng)
+    c = summary.conditions["coupled_eta_2"].per_step
+    c["surprise"].mean[0, 0] = np.nan  # one entry
+    c["surprise"].ci95_lo[0] = np.nan  # a whole row
+    c["goal_nll"].mean[10:, 1] = np.nan
+    c["goal_nll"].mean[13, 1] = 0.5  # a lone defined point
+    c["position"].ci95_hi[:] = np.nan  # no band at all
+    summary.conditions["short_one"] = ConditionSummary("zero", 1, 0, summary.conditions["zero_control"].agents, {
+        f: Curve(np.zeros((5, w)), np.full((5, w), np.nan), np.full((5, w), np.nan))
+        for f, w in (("goal_nll", A), ("control", 2))})
+    summary.conditions["no_steps"] = dataclasses.replace(  # a curve of no steps draws nothing
+        summary.conditions["zero_control"], per_step={"position": Curve(*(np.zeros((0, 0)),) * 3)})
+    paths = mc_band_figures(summary, outdir=tmp_path, fmt="pdf", dpi=40)
+    assert [p.name for p in paths] == [n.replace(".png", ".pdf") for n in BAND_FILES]
+    assert all(p.stat().st_size > 5000 for p in paths)
 
 
-def _drop_agent(conds):
-    for curve in conds["uncoupled"]["per_step"]["surprise"].values():
-        for row in curve:
-            row.pop()
+def _set(field, name="zero_control", **arrays):
+    def edit(s):
+        c = s.conditions[name].per_step[field]
+        keys = ("mean", "ci95_lo", "ci95_hi")
+        s.conditions[name].per_step[field] = Curve(**{k: arrays.get(k, getattr(c, k)) for k in keys})
+    return edit
 
 
 @pytest.mark.parametrize(
     "edit,kwargs,match",
     [
-        (_drop_agent, {}, "different numbers of agents"),
-        (None, dict(goal_mean=(1.0,)), "goal_mean has 1 entries but the summary has 2 agents"),
-        (None, dict(goal_var=(1.0, -1.0)), "goal_var must be non-negative"),
         (None, dict(fmt="jpg"), "unknown fmt 'jpg'"),
-        (None, dict(u_limits=(1.0, -1.0)), "u_limits"),
-        (None, dict(step_seconds=0.0), "step_seconds"),
-        (lambda c: c["coupled"]["per_step"].pop("position"), {}, r"\['position'\] is missing"),
-        (lambda c: c["coupled"]["per_step"]["control"].pop("ci95_hi"), {}, "no 'ci95_hi' entry"),
-        (lambda c: c["coupled"]["per_step"]["control"]["mean"].pop(), {}, "different numbers of steps"),
-        (lambda c: c["coupled"]["per_step"]["control"]["mean"][3].pop(), {}, "rows of different lengths"),
-        (lambda c: c["coupled"]["per_step"]["control"]["mean"][3].__setitem__(0, "x"), {}, "numbers or None"),
-        (lambda c: c["uncoupled"].pop("episodes"), {}, "'episodes'.*non-negative integer"),
-        (lambda c: c.clear(), {}, "empty"),
+        (None, dict(dpi=-3), "dpi"),
+        (_set("control", mean=np.zeros((T, 3)), ci95_lo=np.zeros((T, 3)), ci95_hi=np.zeros((T, 3))), {},
+         r"per_step\['control'\] has width 3 but the task has 2 inputs"),
+        (_set("goal_nll", mean=np.zeros((T, 2)), ci95_lo=np.zeros((T, 2)), ci95_hi=np.zeros((T, 2))), {},
+         "width 2 but the task has 3 outputs"),
+        (_set("position", ci95_hi=np.zeros((T - 1, A))), {}, "of one shape"),
+        (lambda s: s.conditions["zero_control"].per_step.__setitem__("x", [[1.0]]), {},
+         "must be a carx_jax.summary.Curve"),
+        (lambda s: s.conditions.clear(), {}, "no conditions"),
+        (lambda s: s.conditions.__setitem__("z", dataclasses.replace(s.conditions["zero_control"], agents=())), {},
+         "different numbers of agents"),
+        (lambda s: object.__setattr__(s, "task", dataclasses.replace(TASK, goal_var=(1.0, -1.0, 1.0))), {}, "goal_var"),
+        (lambda s: object.__setattr__(s, "task", dataclasses.replace(TASK, step_seconds=0.0)), {}, "step_seconds"),
+        (lambda s: object.__setattr__(s, "task", Task.default(2)), {}, "task has 2 outputs .* has 3 agents"),
     ],
 )
 def test_band_figures_bad_inputs_fail_before_writing(tmp_path, rng, edit, kwargs, match):
-    summary = _bad_summary(rng, edit) if edit else fake_summary(rng)
-    args = dict(BAND_ARGS, outdir=tmp_path / "f")
-    args.update(kwargs)
+    summary = fake_summary(rng)
+    if edit:
+        edit(summary)
     with pytest.raises(ValueError, match=match):
-        mc_band_figures(summary, **args)
+        mc_band_figures(summary, outdir=tmp_path / "f", **kwargs)
     assert not (tmp_path / "f").exists()
 
 
-def test_paired_figure_written(tmp_path, rng):
+def test_band_figures_refuse_what_is_not_a_summary(tmp_path):
+    with pytest.raises(ValueError, match="must be a carx_jax.summary.Summary"):
+        mc_band_figures([1, 2], outdir=tmp_path / "f")
+    with pytest.raises(SummaryError, match="conditions is empty"):
+        mc_band_figures({"conditions": {}}, outdir=tmp_path / "f")
+    assert not (tmp_path / "f").exists()
+
+
+# ----------------------------------------------------------------------------- paired differences
+
+E = 200
+REF = "coupled_eta_2"
+METRICS = ("mean_surprise", "mean_goal_nll", "final_error", "control_effort")
+
+
+def fake_episodes(rng, lacks=(), shift=0.3):
+    first = {m: np.abs(rng.standard_normal((E, A))) for m in METRICS}
+    first["finite"] = np.ones(E, bool)
+    second = {m: v + shift + 0.5 * rng.standard_normal(v.shape) for m, v in first.items() if m != "finite"}
+    second["finite"] = np.ones(E, bool)
+    second["finite"][5] = False  # a diverged episode: its values must not count
+    second["mean_surprise"][5] = np.inf
+    for m in lacks:
+        second.pop(m)
+    return first, second
+
+
+def test_one_other_condition_keeps_the_readme_name(tmp_path, rng):
     first, second = fake_episodes(rng)
-    path = paired_difference_figure(first, second, outdir=tmp_path / "figs")
-    assert path == tmp_path / "figs" / "mc_paired_differences.png"
-    assert path.stat().st_size > 20_000
-    assert [q.name for q in (tmp_path / "figs").iterdir()] == [path.name]
+    paths = paired_difference_figures(first, {"uncoupled_eta_2": second}, reference_name=REF,
+                                      outdir=tmp_path / "figs", dpi=40)
+    assert paths == [tmp_path / "figs" / "mc_paired_differences.png"]
+    assert paths[0].stat().st_size > 10_000
+    assert [q.name for q in (tmp_path / "figs").iterdir()] == ["mc_paired_differences.png"]
 
 
-def test_paired_figure_text(tmp_path, rng):
+def test_several_others_one_file_each_with_the_metrics_both_have(tmp_path, rng):
+    first, second = fake_episodes(rng)
+    _, zero = fake_episodes(rng, lacks=("mean_surprise",))
+    others = {"uncoupled_eta_2": second, "zero_control": zero, "u=0.5 / const": second}
+    with matplotlib.rc_context({"svg.fonttype": "none"}):
+        paths = paired_difference_figures(first, others, reference_name=REF, outdir=tmp_path, fmt="svg", task=TASK)
+    assert [p.name for p in paths] == ["mc_paired_uncoupled_eta_2.svg", "mc_paired_zero_control.svg",
+                                       "mc_paired_u_0.5___const.svg"]
+    svg = [p.read_text() for p in paths]
+    for name, text in zip(others, svg, strict=True):
+        assert f"{name} − {REF} (positive: {REF} better)" in text
+        assert "199 of 200 episodes finite in both" in text
+        assert "mass" not in text and "mean_goal_nll — agent 3 (cart x)" in text
+        assert "agent 2 is passive" in text  # control_effort of the passive agent
+    assert "mean_surprise — agent 1" in svg[0] and "mean_surprise" not in svg[1]
+
+
+def test_paired_numbers_match_an_independent_computation(tmp_path, rng):
     first, second = fake_episodes(rng)
     with matplotlib.rc_context({"svg.fonttype": "none"}):
-        path = paired_difference_figure(first, second, metrics=("final_error",), outdir=tmp_path, fmt="svg")
+        (path,) = paired_difference_figures(first, {"zero_control": second}, reference_name=REF,
+                                            metrics=("final_error",), outdir=tmp_path, fmt="svg")
     text = path.read_text()
-    ok = np.ones(200, bool)
+    ok = np.ones(E, bool)
     ok[5] = False
-    d = second["final_error"][ok, 0] - first["final_error"][ok, 0]
-    half = 1.959964 * d.std(ddof=1) / np.sqrt(d.size)
-    assert f"mean diff = {d.mean():.3g} [{d.mean() - half:.3g}, {d.mean() + half:.3g}]" in text
-    assert f"coupled better in {100 * np.mean(d > 0):.1f}% (n = 199)" in text
-    assert "uncoupled − coupled (positive: coupled better)" in text
-    assert "199 of 200 episodes finite in both" in text
+    for a in range(A):
+        d = second["final_error"][ok, a] - first["final_error"][ok, a]
+        half = 1.959964 * d.std(ddof=1) / np.sqrt(d.size)
+        assert f"mean diff = {d.mean():.3g} [{d.mean() - half:.3g}, {d.mean() + half:.3g}]" in text
+        assert f"{REF} better in {100 * np.mean(d > 0):.1f}% (n = 199)" in text
+    assert "mean_goal_nll" not in text
 
 
-def test_paired_figure_degenerate(tmp_path):
+def test_paired_degenerate_values_draw(tmp_path):
     """n = 1, all-equal differences (ties), huge values and no finite pair at all draw without error."""
     ones = np.ones((4, 2))
     first = {"a": ones, "b": ones, "c": np.full((4, 2), 1e300), "finite": np.array([True, False, True, True])}
     second = {"a": ones + 2.0, "b": ones, "c": np.full((4, 2), -1e300), "finite": np.array([True, True, False, False])}
-    path = paired_difference_figure(first, second, names=("x", "y"), metrics=("a", "b", "c"), outdir=tmp_path)
+    (path,) = paired_difference_figures(first, {"y": second}, reference_name="x", metrics=("a", "b", "c"),
+                                        outdir=tmp_path, dpi=40)
     assert path.stat().st_size > 10_000
     none_finite = dict(second, finite=np.zeros(4, bool))
-    path = paired_difference_figure(first, none_finite, names=("x", "y"), metrics=("a",), outdir=tmp_path)
-    assert path.stat().st_size > 5000
+    (path,) = paired_difference_figures(first, {"y": none_finite}, reference_name="x", metrics=("a",),
+                                        outdir=tmp_path, dpi=40)
+    assert path.stat().st_size > 3000
 
 
 @pytest.mark.parametrize(
@@ -167,19 +264,35 @@ def test_paired_figure_degenerate(tmp_path):
     [
         (lambda f, s: s.update(final_error=s["final_error"][:, :1]), {}, "different numbers of agents"),
         (lambda f, s: s.update({m: v[:-1] for m, v in s.items()}), {}, "cannot pair|shape"),
-        (lambda f, s: f.pop("mean_goal_nll"), {}, "no metric 'mean_goal_nll'"),
         (lambda f, s: s.pop("finite"), {}, "no 'finite' entry"),
-        (lambda f, s: f.update(finite=np.ones((200, 2), bool)), {}, "must be 1-D"),
-        (lambda f, s: f.update(final_error=np.ones(200)), {}, r"shape \(episodes=200, agents\)"),
+        (lambda f, s: f.update(finite=np.ones((E, 2), bool)), {}, "must be 1-D"),
+        (lambda f, s: f.update(final_error=np.ones(E)), {}, r"shape \(episodes=200, agents\)"),
+        (lambda f, s: [s.pop(m) for m in METRICS], {}, "none of the metrics"),
         (None, dict(fmt="jpeg"), "unknown fmt 'jpeg'"),
+        (None, dict(dpi="high"), "dpi"),
         (None, dict(metrics=()), "metrics"),
-        (None, dict(names=("coupled",)), "names"),
+        (None, dict(metrics=("final_error", "final_error")), "duplicates"),
+        (None, dict(metrics=("final_error", "settle_time")), "no pair has the metric 'settle_time'"),
+        (None, dict(reference_name=""), "reference_name"),
+        (None, dict(reference_name="other_one"), "is among others"),
+        (None, dict(task=Task.default(2)), "task has 2 outputs"),
     ],
 )
-def test_paired_figure_bad_inputs_fail_before_writing(tmp_path, rng, edit, kwargs, match):
+def test_paired_bad_inputs_fail_before_writing(tmp_path, rng, edit, kwargs, match):
     first, second = fake_episodes(rng)
     if edit:
         edit(first, second)
+    args = dict(reference_name=REF, outdir=tmp_path / "f")
+    args.update(kwargs)
     with pytest.raises(ValueError, match=match):
-        paired_difference_figure(first, second, outdir=tmp_path / "f", **kwargs)
+        paired_difference_figures(first, {"other_one": second}, **args)
+    assert not (tmp_path / "f").exists()
+
+
+def test_paired_refuses_names_that_share_a_file(tmp_path, rng):
+    first, second = fake_episodes(rng)
+    with pytest.raises(ValueError, match=r"would all be written to mc_paired_a_b.png"):
+        paired_difference_figures(first, {"a b": second, "a_b": second}, reference_name=REF, outdir=tmp_path / "f")
+    with pytest.raises(ValueError, match="non-empty mapping"):
+        paired_difference_figures(first, {}, reference_name=REF, outdir=tmp_path / "f")
     assert not (tmp_path / "f").exists()

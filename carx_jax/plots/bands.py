@@ -26,6 +26,7 @@ from carx_jax.plots.style import (
     check_task,
     condition_colors,
     legend_cols,
+    no_motor,
     prepare_outdir,
     safe_name,
     save_figure,
@@ -119,10 +120,9 @@ def _figure(summary: Summary, task: Task, field: str, colors: Mapping[str, str],
         ax.set_xlabel("time [s]" if timed else "step")
         ax.grid(True, alpha=0.3)
         if col is None:
-            ax.text(0.5, 0.5, f"agent {a + 1} is passive:\nno motor, no control", transform=ax.transAxes,
-                    ha="center", va="center", color="0.3")
+            no_motor(ax, a)
             continue
-        curves = [(colors[name], c.per_step[field]) for name, c in have.items()]
+        curves = [(colors[name], c.per_step[field]) for name, c in have.items() if c.per_step[field].steps]
         for color, c in curves:  # every band first, so no band covers another condition's line
             _band(ax, step_times(c.steps, dt), c.ci95_lo[:, col], c.ci95_hi[:, col], color)
         for color, c in curves:

@@ -28,6 +28,7 @@ from carx_jax.plots.style import (
     check_task,
     condition_colors,
     finite_or_nan,
+    no_motor,
     prepare_outdir,
     save_figure,
     step_times,
@@ -102,12 +103,6 @@ def _grid(rows: Mapping[str, Mapping[str, np.ndarray]], task: Task, *, suptitle:
     return fig
 
 
-def _no_motor(ax: Axes, agent: int) -> None:
-    ax.text(0.5, 0.5, f"agent {agent + 1} is passive:\nno motor, no control", transform=ax.transAxes,
-            ha="center", va="center", color="0.3")
-    ax.tick_params(left=False, labelleft=False)
-
-
 def paper_figures(trajectories: Mapping[str, Any], *, task: Task, outdir: str | os.PathLike, episode: int = 0,
                   fmt: str = "png", dpi: float = 150) -> list[pathlib.Path]:
     """Writes the Section-4 figures of one kept episode of every condition.
@@ -153,9 +148,11 @@ def paper_figures(trajectories: Mapping[str, Any], *, task: Task, outdir: str | 
             inputs, or an episode out of range.
     """
     check_fmt_dpi(fmt, dpi)
-    if not isinstance(trajectories, Mapping) or not trajectories:
-        raise ValueError("trajectories must be a non-empty mapping condition -> {field: array}; got "
-                         f"{trajectories if isinstance(trajectories, Mapping) else type(trajectories).__name__!r}")
+    if not isinstance(trajectories, Mapping):
+        raise ValueError(f"trajectories must be a mapping condition -> {{field: array}}, got "
+                         f"{type(trajectories).__name__}")
+    if not trajectories:
+        raise ValueError("trajectories is empty; need at least one condition")
     if isinstance(episode, bool) or not isinstance(episode, (int, np.integer)):
         raise ValueError(f"episode must be an integer, got {episode!r}")
     check_task(task)
@@ -181,7 +178,7 @@ def paper_figures(trajectories: Mapping[str, Any], *, task: Task, outdir: str | 
     def controls(ax: Axes, name: str, d: Mapping[str, np.ndarray], a: int) -> None:
         j = task.drives[a]
         if j is None:
-            _no_motor(ax, a)
+            no_motor(ax, a)
             return
         u = d["u"][:, j]
         ax.step(step_times(len(u), dt), u, where="post", color=colors[name], lw=1.2)

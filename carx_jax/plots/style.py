@@ -14,6 +14,7 @@ import re
 from collections.abc import Mapping, Sequence
 
 import numpy as np
+from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
 from carx_jax.io import atomic_path
@@ -124,7 +125,7 @@ def check_task(task: Task, n_outputs: int | None = None) -> Task:
             raise ValueError(f"task.{name} must be finite, got {list(getattr(task, name))}")
     if any(v < 0 for v in task.goal_var):
         raise ValueError(f"task.goal_var must be non-negative, got {list(task.goal_var)}")
-    for j, (lo, hi) in enumerate(zip(task.u_min, task.u_max)):
+    for j, (lo, hi) in enumerate(zip(task.u_min, task.u_max, strict=True)):
         if not lo <= hi:
             raise ValueError(f"task limits of input {j} ({task.inputs[j]!r}) must have u_min <= u_max, "
                              f"got [{lo}, {hi}]")
@@ -134,6 +135,13 @@ def check_task(task: Task, n_outputs: int | None = None) -> Task:
 def agent_label(task: Task, agent: int) -> str:
     """``"agent 1 (mass 1)"``: the agent's number and the output it observes."""
     return f"agent {agent + 1} ({task.outputs[agent]})"
+
+
+def no_motor(ax: Axes, agent: int) -> None:
+    """Marks the panel of a passive agent (it drives no input), which has no control to draw."""
+    ax.text(0.5, 0.5, f"agent {agent + 1} is passive:\nno motor, no control", transform=ax.transAxes,
+            ha="center", va="center", color="0.3")
+    ax.tick_params(left=False, labelleft=False)
 
 
 def step_times(steps: int, step_seconds: float) -> np.ndarray:
