@@ -31,7 +31,10 @@ from hydra.experimental.callback import Callback
 from omegaconf import DictConfig, OmegaConf
 
 import carx_jax  # noqa: F401  (enables float64 before any array exists)
-from carx_jax.config import ConfigError, compose_config, config_dir, from_omegaconf, load_config, register_resolvers
+from carx_jax import experiment
+from carx_jax.checks import ConfigError
+from carx_jax.compose import compose_config, from_omegaconf, register_defaults, register_resolvers
+from carx_jax.conditions import config_dir
 
 log = logging.getLogger("carx_jax")
 
@@ -54,11 +57,9 @@ def _task(dcfg: DictConfig) -> None:
     except ConfigError as err:
         _error(err)
         sys.exit(2)
-    from carx_jax.montecarlo import RunFolderError
-
     try:
         _run(cfg, hc)
-    except (RunFolderError, ValueError) as err:
+    except (experiment.RunFolderError, ValueError) as err:
         _error(err)
         sys.exit(2)
     except KeyboardInterrupt:
@@ -76,23 +77,21 @@ def _error(err: BaseException | str) -> None:
 
 
 def _run(cfg, hc) -> None:
-    from carx_jax import experiment
-    from carx_jax.montecarlo import enable_compile_cache
-
     # JAX logs its backend probing (TPU, CUDA...) at INFO; Hydra shows INFO by default.
     logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
     outdir = hc.runtime.output_dir
-    log.info("carx-jax %s: %d episodes x %s, output %s", carx_jax.__version__, cfg.episodes, cfg.conditions, outdir)
-    cache = enable_compile_cache(cfg.mc.compile_cache)
+    log.info("carx-jax %s: %d episodes x %s, output %s", carx_jax.__version__, cfg.episodes,
+             ", ".join(cfg.condition_names), outdir)
+    cache = experiment.compile_cache(cfg.mc.compile_cache)
     if cache:
         log.info("JAX compilation cache: %s", cache)
     if cfg.mc.vectorize_sweep:
         jobs = _vectorized_jobs(_sweep_params(hc), list(hc.overrides.task), list(hc.overrides.hydra))
         log.info("mc.vectorize_sweep: %d sweep values in one compiled run", len(jobs))
         dirs = [os.path.join(outdir, str(k)) for k in range(len(jobs))]
-        for d, (overrides, _) in zip(dirs, jobs):
-            _write_overrides(d, overrides)
-        experiment.run_sweep([c for _, c in jobs], dirs)
+        for d, (overrides, _, composed) in zip(dirs, jobs):
+            _write_job_config(d, overrides, composed)
+        experiment.run_sweep([c for _, c, _ in jobs], dirs)
     else:
         experiment.run(cfg, outdir)
 
@@ -102,8 +101,6 @@ def _run(cfg, hc) -> None:
 
 def _sweep_job(dcfg: DictConfig, hc) -> None:
     """One job of a multirun: a failure is recorded in the job folder and the sweep goes on."""
-    from carx_jax.montecarlo import RunFolderError
-
     outdir = pathlib.Path(hc.runtime.output_dir)
     overrides = list(hc.overrides.task)
     label = f"job {hc.job.num} ({' '.join(overrides)})"
@@ -116,7 +113,7 @@ def _sweep_job(dcfg: DictConfig, hc) -> None:
     except KeyboardInterrupt:
         raise
     except Exception as err:  # noqa: BLE001 - every failure is recorded; the other jobs still run
-        expected = isinstance(err, (ConfigError, RunFolderError, ValueError))
+        expected = isinstance(err, (ConfigError, experiment.RunFolderError, ValueError))
         record = {"status": "failed", "job": hc.job.num, "overrides": overrides, "type": type(err).__name__,
                   "error": _one_line(err)}
         if isinstance(err, ConfigError):
@@ -190,8 +187,9 @@ def _sweep_params(hc) -> dict:
     return dict(hc.sweeper.params or {})
 
 
-def _vectorized_jobs(params: dict, task: list[str], hydra_overrides: list[str] = ()) -> list[tuple[list[str], object]]:
-    """The sweep's jobs (the cartesian product of ``hydra.sweeper.params``), composed and validated.
+def _vectorized_jobs(params: dict, task: list[str], hydra_overrides: list[str] = ()) -> list[tuple]:
+    """The sweep's jobs (the cartesian product of ``hydra.sweeper.params``), composed and validated:
+    (overrides, config, composed YAML text) per job.
 
     Raises ConfigError or ValueError naming the first bad job; nothing has run then.
     """
@@ -214,25 +212,28 @@ def _vectorized_jobs(params: dict, task: list[str], hydra_overrides: list[str] =
     jobs = []
     for k, combo in enumerate(itertools.product(*axes)):
         try:
-            jobs.append((task + list(combo), load_config(extra + task + list(combo))))
+            composed = compose_config(extra + task + list(combo))
+            cfg = from_omegaconf(OmegaConf.to_container(composed, resolve=True))
+            jobs.append((task + list(combo), cfg, OmegaConf.to_yaml(composed, resolve=True)))
         except ConfigError as err:
             raise ValueError(
                 f"mc.vectorize_sweep: sweep job {k} ({' '.join(combo)}): {err}; nothing was run (fix the value, "
                 "or run the sweep with -m, where a bad job fails alone)"
             ) from None
-    from carx_jax.montecarlo import vectorizable
-
-    vectorizable([c for _, c in jobs])
+    experiment.check_sweep([c for _, c, _ in jobs])
     _preflight_jobs[key] = jobs
     return jobs
 
 
-def _write_overrides(job_dir: str, overrides: list[str]) -> None:
-    """The job's overrides where Hydra puts them, so that carx-jax-report reads this folder like a multirun."""
+def _write_job_config(job_dir: str, overrides: list[str], composed: str) -> None:
+    """The job's overrides and composed config where Hydra puts them, so that carx-jax-report
+    reads this folder like a multirun's."""
     from carx_jax import io
 
     with io.atomic_path(os.path.join(job_dir, ".hydra", "overrides.yaml")) as tmp:
         tmp.write_text(OmegaConf.to_yaml(OmegaConf.create(list(overrides))))
+    with io.atomic_path(os.path.join(job_dir, ".hydra", "config.yaml")) as tmp:
+        tmp.write_text(composed)
 
 
 # --------------------------------------------------------------------------- before Hydra starts
@@ -258,8 +259,6 @@ def _preflight(argv: list[str]) -> str | None:
     if (args.cfg or args.help or args.hydra_help or args.info or args.shell_completion or args.config_path
             or args.config_name or args.config_dir or args.experimental_rerun or args.resolve or args.package):
         return None
-    from carx_jax.montecarlo import RunFolderError
-
     try:
         composed = compose_config(args.overrides, with_hydra=True)
         container = OmegaConf.to_container(composed, resolve=False)
@@ -271,25 +270,19 @@ def _preflight(argv: list[str]) -> str | None:
             task = [o for o in args.overrides if not o.lstrip("+~").startswith("hydra")]
             hydra_ov = [o for o in args.overrides if o.lstrip("+~").startswith("hydra")]
             jobs = _vectorized_jobs(params, task, hydra_ov)
-            folders = [(run_dir / str(k), c) for k, (_, c) in enumerate(jobs)] if run_dir else []
+            folders = [(run_dir / str(k), c) for k, (_, c, _) in enumerate(jobs)] if run_dir else []
         else:
             folders = [(run_dir, cfg)] if run_dir else []
         for folder, c in folders:  # refuse a folder of another config before Hydra rewrites its .hydra/
-            if (folder / "mc_config.json").is_file():
-                from carx_jax.montecarlo import claim_folder
-
-                claim_folder(folder, c)  # only compares when the file exists
-            from carx_jax import io
-
-            busy = io.folder_holder(folder)
+            busy = experiment.check_folder(folder, c)
             if busy:
-                return f"{folder} is in use by another carx-jax run ({busy}); wait for it to finish or use another folder"
+                return busy
         if run_dir is not None:
             try:  # Hydra would fail on it with its own message; the config is valid, so the folder is wanted
                 run_dir.mkdir(parents=True, exist_ok=True)
             except OSError as err:
                 return f"hydra.run.dir = {str(run_dir)!r}: cannot create the output folder ({err.strerror or err})"
-    except (ConfigError, RunFolderError, ValueError) as err:
+    except (ConfigError, experiment.RunFolderError, ValueError) as err:
         return str(err)
     except Exception:  # noqa: BLE001 - e.g. an interpolation only Hydra's app resolves: the task validates
         log.debug("pre-flight check skipped", exc_info=True)
@@ -312,10 +305,9 @@ _app = _app_function()
 
 def main() -> None:
     """Console-script entry point."""
-    from carx_jax.montecarlo import split_host_devices
-
-    split_host_devices()
+    experiment.prepare_process()
     register_resolvers()
+    register_defaults()
     argv = sys.argv[1:]
     problem = _preflight(argv)
     if problem is not None:

@@ -1,24 +1,23 @@
 """Run an experiment's conditions on common noise and write its files (no Hydra here).
 
-Files written to ``outdir``:
-  * ``summary.json``: config, per condition and agent the statistics with 95% CIs
-    (over steps and episodes, and per step), settling, diverged counts, and the
-    paired uncoupled - coupled comparison with sign and Wilcoxon tests (the same
-    bytes for the same config); ``summary.md``, the same as tables;
-  * ``run_info.json``: wall and compile times, versions, device, precision;
-  * ``trajectories.npz``: the kept episodes' Trajectory fields as
-    ``<condition>_<field>`` (kept, steps, agents), plus ``time`` (steps,) in seconds;
-  * ``episodes.npz``: every episode's summary as ``<condition>_<statistic>``;
-  * figures: the paper layout of one kept episode (``observations``, ``controls``,
-    ``goal_alignment``, ``surprise``), the Monte Carlo bands over time
-    (``mc_surprise``, ``mc_goal_alignment``, ``mc_position``, ``mc_control``) and the
-    paired differences (``mc_paired_differences``).
-  * ``mc_config.json`` and ``chunks/``: the resumable state (see :mod:`carx_jax.montecarlo`).
+Files written to ``outdir`` (see docs/results.md; :func:`carx_jax.load_run` reads them back):
+  * ``summary.json``: the typed :class:`~carx_jax.summary.Summary` (config, per condition and
+    agent the statistics with 95% CIs, per-step curves, the reference paired against every
+    other condition); the same bytes for the same config; ``summary.md``, the same as tables;
+  * ``run_info.json``: wall and compile times, versions, device, precision, execution settings;
+  * ``trajectories.npz``: the kept episodes' per-step fields as ``<condition>/<field>``
+    (kept, steps, width), plus ``time`` (steps,) in seconds;
+  * ``episodes.npz``: every episode's metrics as ``<condition>/<metric>``;
+  * figures: one kept episode in the paper's layout, the Monte Carlo bands over time and
+    the paired differences;
+  * ``mc_config.json`` and ``chunks/``: the resumable state (see :mod:`carx_jax.engine.runfolder`).
+
+This module is what the CLI talks to: it also holds the checks the CLI runs before
+Hydra makes a folder, and the process set-up.
 """
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import os
 import pathlib
@@ -32,9 +31,37 @@ import numpy as np
 
 from carx_jax import io, montecarlo, plots, stats
 from carx_jax.config import ExperimentConfig
-from carx_jax.types import Trajectory
+from carx_jax.engine import runfolder
+from carx_jax.engine.process import enable_compile_cache, split_host_devices
+from carx_jax.summary import Summary, Task
 
 log = logging.getLogger(__name__)
+
+RunFolderError = runfolder.RunFolderError
+
+
+def prepare_process() -> None:
+    """What the process needs before JAX starts its backend (one XLA device per CPU core)."""
+    split_host_devices()
+
+
+def compile_cache(setting: str) -> str | None:
+    return enable_compile_cache(setting)
+
+
+def check_folder(folder: str | os.PathLike, cfg: ExperimentConfig) -> str | None:
+    """Why ``folder`` cannot take a run of ``cfg`` (another config's run, another process), or None."""
+    folder = pathlib.Path(folder)
+    runfolder.check_folder(folder, cfg)  # raises RunFolderError for another config
+    busy = io.folder_holder(folder)
+    if busy:
+        return f"{folder} is in use by another carx-jax run ({busy}); wait for it to finish or use another folder"
+    return None
+
+
+def check_sweep(cfgs: list[ExperimentConfig]) -> None:
+    """ValueError unless the jobs of a vectorised sweep can share one compiled program."""
+    montecarlo.vectorizable(cfgs)
 
 
 def environment_info() -> dict[str, Any]:
@@ -74,69 +101,67 @@ def _git_commit() -> str | None:
     return out.stdout.strip() or None if out.returncode == 0 else None
 
 
-def summarize(cfg: ExperimentConfig, results: dict[str, montecarlo.ConditionResult]) -> dict[str, Any]:
-    """summary.json's content: the config and the statistics of every condition."""
-    body = stats.summarize({c: (r.summaries, r.per_step) for c, r in results.items()})
-    return {"config": montecarlo.result_config(cfg), **body}
+def task_of(cfg: ExperimentConfig) -> Task:
+    """The run's Task: the plant's signals, its limits and step time, and the goal."""
+    sig = cfg.signals
+    return Task(outputs=sig.outputs, inputs=sig.inputs, drives=sig.drives, u_min=sig.u_min, u_max=sig.u_max,
+                step_seconds=sig.step_seconds, goal_mean=tuple(cfg.agent.goal_mean),
+                goal_var=tuple(cfg.agent.goal_var))
 
 
-def write_outputs(cfg: ExperimentConfig, outdir: pathlib.Path, results, summary) -> None:
-    io.write_json(outdir / "summary.json", summary)
+def summarize(cfg: ExperimentConfig, results: dict[str, montecarlo.ConditionResult]) -> Summary:
+    """summary.json's content: the result config and the statistics of every condition."""
+    return stats.summarize(
+        {c: (r.summaries, r.per_step) for c, r in results.items()},
+        controllers={c: r.controller for c, r in results.items()},
+        reference=cfg.reference,
+        task=task_of(cfg),
+        config=runfolder.result_config(cfg),
+    )
+
+
+def write_outputs(cfg: ExperimentConfig, outdir: pathlib.Path, results, summary: Summary) -> None:
+    summary.save(outdir / "summary.json")
     with io.atomic_path(outdir / "summary.md") as tmp:
         tmp.write_text(stats.summary_markdown(summary, title=f"carx-jax: {cfg.episodes} episodes per condition"))
     if cfg.output.trajectories:
-        arrays = {f"{c}_{f}": getattr(r.kept, f) for c, r in results.items() for f in Trajectory._fields}
-        arrays["time"] = cfg.plant.step_seconds * np.arange(1, cfg.steps + 1)
+        arrays = {f"{c}/{f}": v for c, r in results.items() for f, v in r.kept.items()}
+        arrays["time"] = cfg.signals.step_seconds * np.arange(1, cfg.steps + 1)
         io.write_npz(outdir / "trajectories.npz", arrays)
     if cfg.output.episode_stats:
-        arrays = {f"{c}_{k}": v for c, r in results.items() for k, v in r.summaries.items()}
+        arrays = {f"{c}/{k}": v for c, r in results.items() for k, v in r.summaries.items()}
         io.write_npz(outdir / "episodes.npz", arrays)
     if cfg.output.figures:
         common = dict(outdir=outdir, fmt=cfg.output.figure_format)
-        plots.paper_figures(
-            {c: r.kept for c, r in results.items()},
-            step_seconds=cfg.plant.step_seconds,
-            goal_mean=cfg.agent.goal_mean,
-            goal_var=cfg.agent.goal_var,
-            u_limits=(cfg.plant.u_min, cfg.plant.u_max),
-            episode=cfg.output.figure_episode,
-            **common,
-        )
-        plots.mc_band_figures(
-            summary,
-            step_seconds=cfg.plant.step_seconds,
-            goal_mean=cfg.agent.goal_mean,
-            goal_var=cfg.agent.goal_var,
-            u_limits=(cfg.plant.u_min, cfg.plant.u_max),
-            **common,
-        )
-        if "coupled" in results and "uncoupled" in results:
-            plots.paired_difference_figure(results["coupled"].summaries, results["uncoupled"].summaries, **common)
+        plots.paper_figures({c: r.kept for c, r in results.items()}, task=summary.task,
+                            episode=cfg.output.figure_episode, **common)
+        plots.mc_band_figures(summary, **common)
+        ref = summary.reference
+        others = {c: r.summaries for c, r in results.items() if c != ref}
+        if others:
+            plots.paired_difference_figures(results[ref].summaries, others, reference_name=ref, task=summary.task,
+                                            **common)
 
 
-def run(cfg: ExperimentConfig, outdir: str | os.PathLike) -> dict[str, Any]:
+def run(cfg: ExperimentConfig, outdir: str | os.PathLike) -> Summary:
     """Run ``cfg`` (resumable in ``outdir``) and write its files there; returns the summary.
 
-    The folder is locked for the whole call: a second process on it is refused.
+    The folder is owned for the whole call (:func:`carx_jax.engine.runfolder.session`):
+    a second process on it is refused, and SIGINT/SIGTERM stop between chunks.
     """
-    t0 = time.perf_counter()
-    with io.folder_lock(outdir), io.stop_at_safe_points():
-        results = montecarlo.run(cfg, run_dir=outdir)
-        return _finish(cfg, pathlib.Path(outdir), results, t0)
+    return run_sweep([cfg], [outdir], vectorize=False)[0]
 
 
-def run_sweep(cfgs: list[ExperimentConfig], outdirs: list[str | os.PathLike]) -> list[dict[str, Any]]:
+def run_sweep(cfgs: list[ExperimentConfig], outdirs: list[str | os.PathLike], *, vectorize: bool = True
+              ) -> list[Summary]:
     """``mc.vectorize_sweep``: every job in one vmapped run, each written to its own folder."""
     t0 = time.perf_counter()
-    with contextlib.ExitStack() as stack:
-        for d in outdirs:
-            stack.enter_context(io.folder_lock(d))
-        stack.enter_context(io.stop_at_safe_points())
-        all_results = montecarlo.run_jobs(cfgs, outdirs)
+    with runfolder.session(outdirs):
+        all_results = montecarlo.run_in_session(cfgs, list(outdirs), vectorize=vectorize)
         return [_finish(c, pathlib.Path(d), r, t0) for c, d, r in zip(cfgs, outdirs, all_results)]
 
 
-def _finish(cfg: ExperimentConfig, outdir: pathlib.Path, results, t0: float) -> dict[str, Any]:
+def _finish(cfg: ExperimentConfig, outdir: pathlib.Path, results, t0: float) -> Summary:
     summary = summarize(cfg, results)
     write_outputs(cfg, outdir, results, summary)
     first = next(iter(results.values()))
@@ -147,8 +172,12 @@ def _finish(cfg: ExperimentConfig, outdir: pathlib.Path, results, t0: float) -> 
             "total": time.perf_counter() - t0,
         },
         "environment": environment_info(),
-        "execution": montecarlo.execution_config(cfg),
+        "execution": runfolder.execution_config(cfg),
     }
     io.write_json(outdir / "run_info.json", info)
     log.info("wrote %s (%.1f s in all)", outdir, info["seconds"]["total"])
     return summary
+
+
+__all__ = ["RunFolderError", "check_folder", "check_sweep", "compile_cache", "environment_info", "prepare_process",
+           "run", "run_sweep", "summarize", "task_of", "write_outputs"]

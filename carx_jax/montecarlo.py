@@ -203,10 +203,7 @@ def run_in_session(cfgs: list[ExperimentConfig], run_dirs: list, *, vectorize: b
         log.warning(FLOAT32_WARNING)
     for c, d in zip(cfgs, run_dirs):
         if d is not None:
-            runfolder.claim_folder(d, c)
-            stale = io.remove_stale_temporaries(d) + io.remove_stale_temporaries(runfolder.pathlib.Path(d) / "chunks")
-            if stale:
-                log.info("removed %d partial file(s) an interrupted run left in %s", stale, d)
+            runfolder.prepare(d, c)
     dtype = jnp.dtype(cfg.dtype)
     jobs_n = len(cfgs) if vectorize else 0
     plant = plants.build(cfg.plant, dtype)

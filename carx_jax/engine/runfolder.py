@@ -142,24 +142,26 @@ def completed_chunks(run_dir, n_chunks: int) -> int:
 
 
 @contextlib.contextmanager
-def session(folders, cfgs=None):
-    """Own a run's folders for the block: lock each (a second process is refused), stop at safe
-    points on SIGINT/SIGTERM, and with ``cfgs`` claim each folder for its config and remove the
-    temporaries an interrupted run left. Taken once, by the entry point (nested blocks of the
-    same process are part of the outer one)."""
-    folders = [pathlib.Path(f) for f in folders if f is not None]
+def session(folders):
+    """Own a run's folders for the block: lock each (a second process is refused) and stop at
+    safe points on SIGINT/SIGTERM. Taken once, by the entry point (a nested block of the same
+    process is part of the outer one)."""
     with contextlib.ExitStack() as stack:
         for d in folders:
-            stack.enter_context(io.folder_lock(d))
+            if d is not None:
+                stack.enter_context(io.folder_lock(d))
         stack.enter_context(io.stop_at_safe_points())
-        if cfgs is not None:
-            for d, cfg in zip(folders, cfgs):
-                claim_folder(d, cfg)
-                stale = io.remove_stale_temporaries(d) + io.remove_stale_temporaries(d / "chunks")
-                if stale:
-                    log.info("removed %d partial file(s) an interrupted run left in %s", stale, d)
         yield
 
 
+def prepare(run_dir, cfg: ExperimentConfig) -> None:
+    """Claim a held folder for ``cfg`` and remove the temporaries an interrupted run left."""
+    run_dir = pathlib.Path(run_dir)
+    claim_folder(run_dir, cfg)
+    stale = io.remove_stale_temporaries(run_dir) + io.remove_stale_temporaries(run_dir / "chunks")
+    if stale:
+        log.info("removed %d partial file(s) an interrupted run left in %s", stale, run_dir)
+
+
 __all__ = ["RunFolderError", "check_folder", "chunk_path", "claim_folder", "completed_chunks", "diff_keys",
-           "execution_config", "fingerprint", "load_chunk", "result_config", "session"]
+           "execution_config", "fingerprint", "load_chunk", "prepare", "result_config", "session"]
