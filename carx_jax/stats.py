@@ -1,4 +1,4 @@
-"""Summary statistics of Monte Carlo episodes: per condition, per agent, and paired.
+"""Interval estimates and paired tests over Monte Carlo episodes.
 
 Confidence-interval methods:
 
@@ -8,46 +8,38 @@ Confidence-interval methods:
   here is a mean over hundreds or more episodes, so the central limit theorem
   applies (the interval is approximate for small ``n`` or very heavy tails).
 * Proportions (settled share, share of paired episodes in which the first
-  condition did better) get the **Wilson score** interval, which stays inside
-  [0, 1] and is well behaved at 0 and ``n`` successes.
-* Paired comparisons also report a two-sided exact **sign test** and a two-sided
-  **Wilcoxon signed-rank test** (large-sample normal form with tie correction
-  and continuity correction).
+  condition did better) get the **Wilson score** interval
+  (``scipy.stats.binomtest(...).proportion_ci(method="wilson")``), which stays
+  inside [0, 1] and is well behaved at 0 and ``n`` successes.
+* Paired comparisons also report a two-sided exact **sign test**
+  (``scipy.stats.binomtest``) and a two-sided **Wilcoxon signed-rank test**
+  (``scipy.stats.wilcoxon``, large-sample normal form with tie and continuity
+  corrections, zeros dropped).
 
-Episodes flagged as not finite (diverged) are counted and excluded from every
-statistic; non-finite values are never averaged in. Everything returned is made
+Non-finite values are dropped before any statistic. Everything returned is made
 of plain Python ``float``/``int``/``list``/``dict``/``None`` and serialises with
 ``json.dumps(..., allow_nan=False)``: undefined quantities are ``None``.
 
 Lower is better for every metric summarised here, so in a paired comparison
-``diff = second - first > 0`` means ``first`` did better in that episode.
+``diff = second - first > 0`` means ``first`` did better.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
+import scipy.stats
 
 Z95: float = 1.959963984540054
 """Standard-normal 0.975 quantile (two-sided 95% normal critical value)."""
 
-#: Per-episode summary fields summarised per agent by :func:`condition_summary`.
-SUMMARY_FIELDS: tuple[str, ...] = (
-    "mean_surprise",
-    "mean_goal_nll",
-    "final_position",
-    "final_error",
-    "final_control",
-)
+_CONFIDENCE = 0.95  # scipy's ndtri(0.5 + 0.5 * 0.95) is Z95 to the last bit
 
-#: Per-episode fields compared per agent by :func:`summarize`'s paired block.
-PAIRED_FIELDS: tuple[str, ...] = ("mean_surprise", "mean_goal_nll", "final_error")
-
-_CHUNK = 1 << 16  # terms per vectorised block of the binomial tail sum
-_TAIL_RTOL = 1e-17  # stop the tail sum once the remainder is below this share
+# SciPy 1.15 renamed wilcoxon's method="approx" to "asymptotic" (scipy PR 21567; "approx" is
+# still mapped to it in 1.17); before 1.15 only "approx" exists.
+_WILCOXON_NORMAL = "asymptotic" if tuple(int(p) for p in scipy.__version__.split(".")[:2]) >= (1, 15) else "approx"
 
 
 def _float_or_none(x: Any) -> float | None:
@@ -66,6 +58,11 @@ def _as_1d(values: Any, name: str = "values") -> np.ndarray:
     if v.ndim != 1:
         raise ValueError(f"{name} must be 1-D, got shape {v.shape}")
     return v
+
+
+def _probability(p: Any) -> float:
+    """A p-value or bound as a plain float clipped to [0, 1]."""
+    return float(min(1.0, max(0.0, float(p))))
 
 
 def mean_ci(values: Any) -> dict[str, Any]:
@@ -103,25 +100,15 @@ def mean_ci(values: Any) -> dict[str, Any]:
     return {"mean": mean, "se": se, "ci95": [lo, hi], "n": n}
 
 
-def _wilson(successes: int, n: int) -> tuple[float, float]:
-    """Wilson score 95% interval ``(lo, hi)`` for ``successes`` out of ``n > 0``."""
-    p = successes / n
-    z2 = Z95 * Z95
-    denom = 1.0 + z2 / n
-    center = (p + z2 / (2.0 * n)) / denom
-    half = Z95 * math.sqrt(p * (1.0 - p) / n + z2 / (4.0 * n * n)) / denom
-    lo = 0.0 if successes == 0 else max(0.0, center - half)
-    hi = 1.0 if successes == n else min(1.0, center + half)
-    return lo, hi
-
-
 def proportion_ci(successes: int, n: int) -> dict[str, Any]:
     """Share of successes with a Wilson score 95% confidence interval.
 
     Method: Wilson score interval
     ``(p + z^2/2n +- z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n)`` with
-    ``z = Z95``; it is exact at the ends (lower bound 0 at 0 successes, upper
-    bound 1 at ``n`` successes) and never leaves [0, 1].
+    ``z = Z95``, computed by ``scipy.stats.binomtest(successes,
+    n).proportion_ci(0.95, method="wilson")`` (Newcombe's equivalent form); it is
+    exact at the ends (lower bound 0 at 0 successes, upper bound 1 at ``n``
+    successes) and is clipped to [0, 1] against rounding.
 
     Args:
         successes: number of successes, ``0 <= successes <= n``.
@@ -139,8 +126,8 @@ def proportion_ci(successes: int, n: int) -> dict[str, Any]:
         raise ValueError(f"need 0 <= successes <= n, got successes={s}, n={n}")
     if n == 0:
         return {"share": None, "ci95": [None, None], "n": 0}
-    lo, hi = _wilson(s, n)
-    return {"share": s / n, "ci95": [lo, hi], "n": n}
+    ci = scipy.stats.binomtest(s, n).proportion_ci(confidence_level=_CONFIDENCE, method="wilson")
+    return {"share": s / n, "ci95": [_probability(ci.low), _probability(ci.high)], "n": n}
 
 
 def _nested(a: np.ndarray, ok: np.ndarray) -> list:
@@ -152,6 +139,26 @@ def _nested(a: np.ndarray, ok: np.ndarray) -> list:
     for size in reversed(a.shape[1:]):
         out = [out[i : i + size] for i in range(0, len(out), size)]
     return out
+
+
+def per_step_arrays(s1: Any, s2: Any, n: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`per_step_ci` as float64 arrays ``(mean, lo, hi)``, NaN where it gives ``None``."""
+    s1 = np.asarray(s1, dtype=np.float64)
+    s2 = np.asarray(s2, dtype=np.float64)
+    if s1.shape != s2.shape:
+        raise ValueError(f"s1 and s2 shapes differ: {s1.shape} vs {s2.shape}")
+    cnt = np.asarray(n, dtype=np.float64)
+    if cnt.ndim == 1 and s1.ndim == 2:
+        cnt = cnt[:, None]
+    cnt = np.broadcast_to(cnt, s1.shape)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        mean = s1 / cnt
+        var = np.maximum((s2 - s1 * mean) / (cnt - 1.0), 0.0)
+        half = Z95 * np.sqrt(var / cnt)
+        lo, hi = mean - half, mean + half
+    ok_mean = (cnt >= 1) & np.isfinite(mean)
+    ok_band = ok_mean & (cnt >= 2) & np.isfinite(lo) & np.isfinite(hi)
+    return np.where(ok_mean, mean, np.nan), np.where(ok_band, lo, np.nan), np.where(ok_band, hi, np.nan)
 
 
 def per_step_ci(s1: Any, s2: Any, n: Any) -> dict[str, list]:
@@ -174,22 +181,8 @@ def per_step_ci(s1: Any, s2: Any, n: Any) -> dict[str, list]:
         mean is ``None`` where ``n < 1`` (or not finite), the band is ``None``
         where ``n < 2`` or the values are not finite.
     """
-    s1 = np.asarray(s1, dtype=np.float64)
-    s2 = np.asarray(s2, dtype=np.float64)
-    if s1.shape != s2.shape:
-        raise ValueError(f"s1 and s2 shapes differ: {s1.shape} vs {s2.shape}")
-    cnt = np.asarray(n, dtype=np.float64)
-    if cnt.ndim == 1 and s1.ndim == 2:
-        cnt = cnt[:, None]
-    cnt = np.broadcast_to(cnt, s1.shape)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        mean = s1 / cnt
-        var = np.maximum((s2 - s1 * mean) / (cnt - 1.0), 0.0)
-        half = Z95 * np.sqrt(var / cnt)
-        lo, hi = mean - half, mean + half
-    ok_mean = (cnt >= 1) & np.isfinite(mean)
-    ok_band = ok_mean & (cnt >= 2) & np.isfinite(lo) & np.isfinite(hi)
-    return {"mean": _nested(mean, ok_mean), "ci95_lo": _nested(lo, ok_band), "ci95_hi": _nested(hi, ok_band)}
+    curves = per_step_arrays(s1, s2, n)
+    return {k: _nested(a, np.isfinite(a)) for k, a in zip(("mean", "ci95_lo", "ci95_hi"), curves)}
 
 
 def _nonzero_finite(diff: Any) -> np.ndarray:
@@ -198,99 +191,56 @@ def _nonzero_finite(diff: Any) -> np.ndarray:
     return d[np.isfinite(d) & (d != 0.0)]
 
 
-def _log_half_binom_cdf(m: int, n: int) -> float:
-    """``log P(X <= m)`` for ``X ~ Binomial(n, 1/2)`` and ``0 <= m <= n / 2``.
-
-    Sums the terms ``pmf(j)`` from ``j = m`` down in relative form
-    ``pmf(j) / pmf(m)`` (ratios ``pmf(j-1)/pmf(j) = j / (n - j + 1) < 1``, built
-    by cumulative sums of logs in vectorised blocks) and stops once a geometric
-    bound on the remainder is below ``_TAIL_RTOL`` of the sum, so a tail with
-    ``n`` up to 10^7 costs a few blocks.
-    """
-    log_pmf_m = math.lgamma(n + 1) - math.lgamma(m + 1) - math.lgamma(n - m + 1) - n * math.log(2.0)
-    total = 1.0  # pmf(m) / pmf(m)
-    log_rel = 0.0  # log pmf(j_hi) / pmf(m)
-    j_hi = m
-    while j_hi > 0:
-        j = np.arange(j_hi, max(0, j_hi - _CHUNK), -1, dtype=np.float64)
-        log_ratio = np.log(j) - np.log(n - j + 1.0)  # log pmf(j-1)/pmf(j)
-        cum = log_rel + np.cumsum(log_ratio)  # log pmf(j-1)/pmf(m)
-        total += float(np.exp(cum).sum())
-        log_rel = float(cum[-1])
-        j_hi = int(j[-1]) - 1
-        if j_hi <= 0:
-            break
-        r = j_hi / (n - j_hi + 1.0)  # largest ratio of the remaining terms
-        remainder = math.exp(log_rel) * r / (1.0 - r)
-        if remainder < _TAIL_RTOL * total:
-            break
-    return log_pmf_m + math.log(total)
-
-
 def sign_test_p(diff: Any) -> float | None:
     """Two-sided exact sign test of a zero median of paired differences.
 
     Method: zeros (and non-finite entries) are dropped; with ``k`` positive out
-    of ``n`` remaining, ``p = min(1, 2 * min(P(X <= k), P(X >= k)))`` for
-    ``X ~ Binomial(n, 1/2)``. The tail is summed exactly in log space (no
-    normal approximation), which is stable for ``n`` up to 10^7 and more; a
-    p-value below the smallest double underflows to 0.0. The test is
-    conservative (its size is at most the nominal level).
+    of ``n`` remaining, ``scipy.stats.binomtest(k, n, 0.5)``, which for
+    ``p = 1/2`` is ``min(1, 2 * min(P(X <= k), P(X >= k)))`` with
+    ``X ~ Binomial(n, 1/2)`` from the exact binomial distribution (no normal
+    approximation; stable for ``n`` up to 10^7 and more, a p-value below the
+    smallest double underflows to 0.0). The test is conservative (its size is
+    at most the nominal level).
 
     Args:
         diff: 1-D array-like of paired differences.
 
     Returns:
-        The p-value, or ``None`` if there is no non-zero difference.
+        The p-value in [0, 1], or ``None`` if there is no non-zero difference.
     """
     d = _nonzero_finite(diff)
     n = int(d.size)
     if n == 0:
         return None
     k = int(np.count_nonzero(d > 0))
-    m = min(k, n - k)  # P(X >= k) = P(X <= n - k) by symmetry
-    p = 2.0 * math.exp(_log_half_binom_cdf(m, n))
-    return float(min(1.0, p))
+    return _probability(scipy.stats.binomtest(k, n, 0.5, alternative="two-sided").pvalue)
 
 
 def wilcoxon_p(diff: Any) -> float | None:
     """Two-sided Wilcoxon signed-rank test of a symmetric-about-zero difference.
 
     Method (large-sample form, meant for ``n >= 20`` or so non-zero
-    differences): zeros (and non-finite entries) are dropped; ``|diff|`` is
-    ranked with average ranks for ties; ``W+`` is the rank sum of the positive
-    differences, with ``E = n(n+1)/4`` and tie-corrected variance
+    differences): ``scipy.stats.wilcoxon(d, zero_method="wilcox",
+    correction=True, method="asymptotic")`` (``"approx"`` before SciPy 1.15).
+    Zeros (and non-finite entries) are dropped; ``|diff|`` is ranked with
+    average ranks for ties; ``W+`` is the rank sum of the positive differences,
+    with ``E = n(n+1)/4`` and tie-corrected variance
     ``V = n(n+1)(2n+1)/24 - sum(t^3 - t)/48`` over tie groups of size ``t``;
-    ``z = max(|W+ - E| - 1/2, 0) / sqrt(V)`` (continuity correction) and
-    ``p = 2 (1 - Phi(z))``. One sort, so ``O(n log n)``.
+    ``z = (|W+ - E| - 1/2) / sqrt(V)`` (continuity correction; ``|W+ - E|`` is
+    a multiple of 1/2, so ``z >= 0``, and ``p = 1`` when ``|W+ - E| <= 1/2``)
+    and ``p = 2 (1 - Phi(z))``. One sort, so ``O(n log n)``.
 
     Args:
         diff: 1-D array-like of paired differences.
 
     Returns:
-        The p-value, or ``None`` if there is no non-zero difference.
+        The p-value in [0, 1], or ``None`` if there is no non-zero difference.
     """
     d = _nonzero_finite(diff)
-    n = int(d.size)
-    if n == 0:
+    if d.size == 0:
         return None
-    order = np.argsort(np.abs(d), kind="stable")
-    a = np.abs(d)[order]
-    new_group = np.empty(n, dtype=bool)
-    new_group[0] = True
-    np.not_equal(a[1:], a[:-1], out=new_group[1:])
-    starts = np.flatnonzero(new_group)
-    counts = np.diff(np.append(starts, n)).astype(np.float64)
-    avg_rank = starts + (counts + 1.0) / 2.0  # 1-based ranks start+1 .. start+count
-    ranks = avg_rank[np.cumsum(new_group) - 1]
-    w_plus = float(ranks[d[order] > 0].sum())
-    nf = float(n)
-    expected = nf * (nf + 1.0) / 4.0
-    var = nf * (nf + 1.0) * (2.0 * nf + 1.0) / 24.0 - float(np.sum(counts**3 - counts)) / 48.0
-    if not var > 0.0:  # cannot happen for n >= 1; kept as a guard
-        return 1.0
-    z = max(abs(w_plus - expected) - 0.5, 0.0) / math.sqrt(var)
-    return float(min(1.0, math.erfc(z / math.sqrt(2.0))))
+    res = scipy.stats.wilcoxon(d, zero_method="wilcox", correction=True, method=_WILCOXON_NORMAL)
+    return _probability(res.pvalue)
 
 
 def paired(first: Any, second: Any) -> dict[str, Any]:
@@ -335,236 +285,13 @@ def paired(first: Any, second: Any) -> dict[str, Any]:
     }
 
 
-def _finite_mask(summaries: Mapping[str, Any]) -> np.ndarray:
-    """The (E,) bool ``finite`` flags of a condition's summaries."""
-    finite = np.asarray(summaries["finite"]).astype(bool)
-    if finite.ndim != 1:
-        raise ValueError(f"summaries['finite'] must be 1-D (episodes,), got shape {finite.shape}")
-    return finite
-
-
-def _field(summaries: Mapping[str, Any], name: str, episodes: int) -> np.ndarray:
-    """A (E, A) summary field, checked against the episode count."""
-    a = np.asarray(summaries[name])
-    if a.ndim != 2 or a.shape[0] != episodes:
-        raise ValueError(f"summaries[{name!r}] must have shape (episodes={episodes}, agents), got {a.shape}")
-    return a
-
-
-def _n_agents(summaries: Mapping[str, Any], episodes: int) -> int:
-    return int(_field(summaries, "mean_surprise", episodes).shape[1])
-
-
-def condition_summary(summaries: Mapping[str, Any], per_step: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
-    """Per-agent statistics of one condition over its finite episodes.
-
-    Method: episodes with ``finite == False`` are counted as diverged and
-    excluded. Per agent, each per-episode field gets a normal-theory CI
-    (:func:`mean_ci`); "settled" is the share of finite episodes with
-    ``settle_step >= 1`` (Wilson CI, :func:`proportion_ci`), and the settle
-    step's mean (normal CI) and median are over the settled finite episodes
-    only. Per-step curves come from :func:`per_step_ci`.
-
-    Args:
-        summaries: per-episode arrays ``mean_surprise``, ``mean_goal_nll``,
-            ``final_position``, ``final_error``, ``final_control`` (E, A) float,
-            ``settle_step`` (E, A) int (1-based, -1 if never settled) and
-            ``finite`` (E,) bool.
-        per_step: field -> ``{"s1": (T, A), "s2": (T, A), "n": (T,)}`` sums
-            over the finite episodes.
-
-    Returns:
-        ``{"episodes", "diverged", "agents": [...], "per_step": {...}}`` (see
-        the module docstring for the JSON guarantees).
-    """
-    finite = _finite_mask(summaries)
-    episodes = int(finite.size)
-    n_agents = _n_agents(summaries, episodes)
-    fields = {name: _field(summaries, name, episodes).astype(np.float64) for name in SUMMARY_FIELDS}
-    settle = _field(summaries, "settle_step", episodes)
-    n_finite = int(finite.sum())
-    agents = []
-    for i in range(n_agents):
-        row: dict[str, Any] = {"agent": i}
-        for name in SUMMARY_FIELDS:
-            row[name] = mean_ci(fields[name][finite, i])
-        s = np.asarray(settle[finite, i], dtype=np.float64)
-        settled = s[np.isfinite(s) & (s >= 1)]
-        row["settled"] = proportion_ci(int(settled.size), n_finite)
-        row["settle_step"] = mean_ci(settled)
-        row["settle_step_median"] = float(np.median(settled)) if settled.size else None
-        agents.append(row)
-    curves = {str(k): per_step_ci(v["s1"], v["s2"], v["n"]) for k, v in per_step.items()}
-    return {"episodes": episodes, "diverged": episodes - n_finite, "agents": agents, "per_step": curves}
-
-
-def summarize(
-    conditions: Mapping[str, tuple[Mapping[str, Any], Mapping[str, Mapping[str, Any]]]],
-    *,
-    pair: Sequence[str] = ("coupled", "uncoupled"),
-) -> dict[str, Any]:
-    """Summary of every condition, plus a paired comparison of two of them.
-
-    Method: each condition via :func:`condition_summary`. When both names in
-    ``pair`` are present, episodes are paired by row index (same seed and
-    noise), any episode diverged in either condition is excluded, and per
-    agent ``mean_surprise``, ``mean_goal_nll`` and ``final_error`` are compared
-    with :func:`paired` (``diff = second - first``).
-
-    Args:
-        conditions: name -> ``(summaries, per_step)`` as taken by
-            :func:`condition_summary`.
-        pair: ``(first, second)`` condition names to compare.
-
-    Returns:
-        ``{"conditions": {name: condition_summary}}`` and, if both of ``pair``
-        ran, ``"paired": {"first", "second", "episodes", "agents": [...]}``.
-
-    Raises:
-        ValueError: if the paired conditions differ in episodes or agents.
-    """
-    out: dict[str, Any] = {
-        "conditions": {str(name): condition_summary(s, ps) for name, (s, ps) in conditions.items()}
-    }
-    first, second = pair
-    if first in conditions and second in conditions:
-        sa, sb = conditions[first][0], conditions[second][0]
-        fa, fb = _finite_mask(sa), _finite_mask(sb)
-        if fa.shape != fb.shape:
-            raise ValueError(f"cannot pair {first!r} ({fa.size} episodes) with {second!r} ({fb.size} episodes)")
-        episodes = int(fa.size)
-        n_agents = _n_agents(sa, episodes)
-        if _n_agents(sb, episodes) != n_agents:
-            raise ValueError(f"cannot pair {first!r} and {second!r}: different numbers of agents")
-        ok = fa & fb
-        agents = []
-        for i in range(n_agents):
-            row: dict[str, Any] = {"agent": i}
-            for name in PAIRED_FIELDS:
-                xa = _field(sa, name, episodes).astype(np.float64)[ok, i]
-                xb = _field(sb, name, episodes).astype(np.float64)[ok, i]
-                row[name] = paired(xa, xb)
-            agents.append(row)
-        out["paired"] = {"first": str(first), "second": str(second), "episodes": int(ok.sum()), "agents": agents}
-    return out
-
-
-# ----------------------------------------------------------------------------- Markdown
-
-
-def _num(x: Any) -> str:
-    """A number with 3 significant digits, or ``n/a``."""
-    x = _float_or_none(x) if isinstance(x, (int, float, np.number)) else None
-    return "n/a" if x is None else f"{x:.3g}"
-
-
-def _pval(x: Any) -> str:
-    """A p-value like ``1.2e-30``, or ``n/a``."""
-    x = _float_or_none(x) if isinstance(x, (int, float, np.number)) else None
-    return "n/a" if x is None else f"{x:.1e}"
-
-
-def _with_ci(value: Any, ci: Any) -> str:
-    """``value [lo, hi]``; ``n/a`` parts where missing."""
-    if _num(value) == "n/a":
-        return "n/a"
-    if not isinstance(ci, (list, tuple)) or len(ci) != 2 or "n/a" in (_num(ci[0]), _num(ci[1])):
-        return _num(value)
-    return f"{_num(value)} [{_num(ci[0])}, {_num(ci[1])}]"
-
-
-def _mean_cell(stat: Any) -> str:
-    if not isinstance(stat, Mapping):
-        return "n/a"
-    return _with_ci(stat.get("mean"), stat.get("ci95"))
-
-
-def _share_cell(stat: Any) -> str:
-    if not isinstance(stat, Mapping):
-        return "n/a"
-    return _with_ci(stat.get("share"), stat.get("ci95"))
-
-
-def _cell_text(s: Any) -> str:
-    return str(s).replace("|", "\\|")
-
-
-def summary_markdown(summary: Mapping[str, Any], title: str = "carx-jax summary") -> str:
-    """Render a :func:`summarize` result as Markdown tables.
-
-    One table per condition (a row per agent: mean surprise, mean goal NLL,
-    final error, settled share, median settle step; means as ``mean [lo, hi]``
-    with 95% CIs, 3 significant digits) with a line of episode and diverged
-    counts, and, when present, a paired table (per agent and metric: mean
-    difference second - first with CI, share first better with Wilson CI,
-    sign-test and Wilcoxon p-values like ``1.2e-30``). Missing or ``None``
-    values render as ``n/a``.
-
-    Args:
-        summary: the dict returned by :func:`summarize`.
-        title: the top-level heading.
-
-    Returns:
-        The Markdown text, ending with a newline.
-    """
-    lines = [f"# {title}", ""]
-    lines += [
-        "Means over finite episodes with 95% normal-theory CIs [lo, hi]; shares with Wilson 95% CIs. "
-        "Lower is better for every metric.",
-        "",
-    ]
-    conditions = summary.get("conditions") or {}
-    for name, cond in conditions.items():
-        cond = cond if isinstance(cond, Mapping) else {}
-        lines.append(f"## Condition: {_cell_text(name)}")
-        lines.append("")
-        episodes, diverged = cond.get("episodes"), cond.get("diverged")
-        lines.append(
-            f"Episodes: {episodes if episodes is not None else 'n/a'}, "
-            f"diverged: {diverged if diverged is not None else 'n/a'}"
-        )
-        lines.append("")
-        lines.append("| agent | mean surprise | mean goal NLL | final error | settled share | median settle step |")
-        lines.append("|---|---|---|---|---|---|")
-        for k, agent in enumerate(cond.get("agents") or []):
-            agent = agent if isinstance(agent, Mapping) else {}
-            cells = [
-                _cell_text(agent.get("agent", k)),
-                _mean_cell(agent.get("mean_surprise")),
-                _mean_cell(agent.get("mean_goal_nll")),
-                _mean_cell(agent.get("final_error")),
-                _share_cell(agent.get("settled")),
-                _num(agent.get("settle_step_median")),
-            ]
-            lines.append("| " + " | ".join(cells) + " |")
-        lines.append("")
-    pair = summary.get("paired")
-    if isinstance(pair, Mapping):
-        first, second = _cell_text(pair.get("first", "first")), _cell_text(pair.get("second", "second"))
-        lines.append(f"## Paired: {second} - {first}")
-        lines.append("")
-        episodes = pair.get("episodes")
-        lines.append(
-            f"Episodes finite in both: {episodes if episodes is not None else 'n/a'}; "
-            f"diff = {second} - {first}, so diff > 0 means {first} did better."
-        )
-        lines.append("")
-        header = f"| agent | metric | mean diff ({second} - {first}) | share {first} better | sign-test p | Wilcoxon p |"
-        lines.append(header)
-        lines.append("|---|---|---|---|---|---|")
-        for k, agent in enumerate(pair.get("agents") or []):
-            agent = agent if isinstance(agent, Mapping) else {}
-            for metric in PAIRED_FIELDS:
-                res = agent.get(metric)
-                res = res if isinstance(res, Mapping) else {}
-                cells = [
-                    _cell_text(agent.get("agent", k)),
-                    metric,
-                    _mean_cell(res.get("diff")),
-                    _with_ci(res.get("share_first_better"), res.get("share_first_better_ci95")),
-                    _pval(res.get("sign_test_p")),
-                    _pval(res.get("wilcoxon_p")),
-                ]
-                lines.append("| " + " | ".join(cells) + " |")
-        lines.append("")
-    return "\n".join(lines)
+__all__ = [
+    "Z95",
+    "mean_ci",
+    "paired",
+    "per_step_arrays",
+    "per_step_ci",
+    "proportion_ci",
+    "sign_test_p",
+    "wilcoxon_p",
+]

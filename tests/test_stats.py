@@ -1,5 +1,8 @@
-"""Tests of carx_jax.stats: interval coverage, test sizes and power, exact references,
-diverged-episode handling, edge cases and the Markdown report.
+"""Tests of carx_jax.stats: interval coverage, test sizes and power, exact references and
+edge cases. The sign test, the Wilcoxon test and the Wilson interval are scipy.stats
+behind our wrappers; these tests say what their numbers must be, and compare them with
+the pre-redesign hand-written code (tests/reference_stats_v1.py). Summaries and their
+Markdown are being redesigned (any number of conditions) and are not importable here.
 
 Simulation tolerances are explicit: a rate estimated from R independent replications
 must lie within 4.5 binomial standard errors, sqrt(q (1 - q) / R), of its target q.
@@ -13,21 +16,30 @@ import math
 import numpy as np
 import pytest
 
-from carx_jax import stats
+import reference_stats_v1 as old
 from carx_jax.stats import (
     Z95,
-    condition_summary,
     mean_ci,
     paired,
     per_step_ci,
     proportion_ci,
     sign_test_p,
-    summarize,
-    summary_markdown,
     wilcoxon_p,
 )
 
 K_SE = 4.5
+
+EPS = np.finfo(np.float64).eps
+# The Wilson bounds are center -+ delta with center, delta <= 1 computed by scipy (Newcombe's
+# form) and by the old code (the textbook form) in about ten roundings each: they agree to a
+# few ulp of 1. Measured: 1.5 eps at most over every k for n <= 2000 and 10^6.
+WILSON_ATOL = 4.5 * EPS
+# Old sign test: exp of lgamma(n + 1) - ..., whose absolute error of a few ulp of n log n
+# (~ 2e-13 for n = 300) becomes a relative error of p; scipy's binomial CDF is exact to ~1e-14.
+SIGN_RTOL_SMALL_N = 1e-12
+# Wilcoxon: both compute the same z to a few roundings; p = erfc(z / sqrt 2) amplifies a
+# relative error of z by about z^2 (z <= 40 above the underflow of p): < 2e-13.
+WILCOXON_RTOL = 1e-12
 
 
 def se_rate(q, reps):
@@ -203,13 +215,15 @@ def test_sign_test_matches_brute_force_binomial():
             assert got == pytest.approx(ref, rel=1e-10, abs=0.0), (n, k, got, ref)
 
 
-def test_sign_test_chunked_tail_sum(monkeypatch):
-    """Tiny blocks force the blockwise tail sum and its stopping rule to do the work."""
-    monkeypatch.setattr(stats, "_CHUNK", 3)
-    for n in (7, 30, 64, 201):
+def test_sign_test_matches_brute_force_at_every_k_of_larger_n():
+    """Every k of larger n (both tails, the centre, the far ends), exact integer references."""
+    for n in (64, 201, 1000):
+        cum = list(itertools.accumulate(math.comb(n, j) for j in range(n + 1)))  # cum[k] = sum_{j<=k} C(n, j)
         for k in range(n + 1):
+            lower, upper = cum[k], cum[n] - (cum[k - 1] if k else 0)
+            ref = min(1.0, 2.0 * min(lower, upper) / 2**n)
             d = np.where(np.arange(n) < k, 1.0, -1.0)
-            assert sign_test_p(d) == pytest.approx(brute_sign_p(k, n), rel=1e-10, abs=0.0), (n, k)
+            assert sign_test_p(d) == pytest.approx(ref, rel=1e-10, abs=0.0), (n, k)
 
 
 def test_sign_test_large_n_is_stable():
@@ -388,186 +402,66 @@ def test_paired_all_zero_and_empty():
     assert e["diff"]["mean"] is None and e["sign_test_p"] is None
 
 
-# ----------------------------------------------------------------------------- condition / summarize
+# ----------------------------------------------------------------------------- scipy behind the wrappers
 
 
-PER_STEP_FIELDS = ("surprise", "goal_nll", "position", "control")
+def random_differences(rng, n):
+    """Paired differences of one of four kinds: continuous, heavy ties and zeros, light ties, many zeros."""
+    kind = int(rng.integers(4))
+    x = rng.normal(float(rng.choice([0.0, 0.1, 0.3, 1.0])), 1.0, n)
+    if kind == 1:
+        x = np.round(x * 2) / 2
+    elif kind == 2:
+        x = np.round(x * 20) / 20
+    elif kind == 3:
+        x[rng.random(n) < 0.2] = 0.0
+    return x
 
 
-def fake_condition(rng, E=60, A=2, T=12, diverged=(), shift=0.0, tol=0.2):
-    """Synthetic per-episode summaries and per-step sums like the engine's."""
-    y = 1.0 + shift + rng.normal(0, 0.3, (E, T, A)).cumsum(axis=1) * 0.1
-    surprise = np.abs(rng.normal(shift + 1.0, 0.5, (E, T, A)))
-    goal = 1.0
-    within = np.abs(y - goal) < tol
-    # 1-based settle step: first k with every j >= k within tol; -1 if the last is not.
-    tail_ok = np.flip(np.logical_and.accumulate(np.flip(within, axis=1), axis=1), axis=1)
-    first = np.argmax(tail_ok, axis=1) + 1
-    settle = np.where(tail_ok[:, -1], first, -1)
-    summaries = {
-        "mean_surprise": surprise.mean(axis=1),
-        "mean_goal_nll": (0.5 * (y - goal) ** 2).mean(axis=1) + 0.919,
-        "final_position": y[:, -1],
-        "final_error": np.abs(y[:, -1] - goal),
-        "final_control": rng.normal(0, 1, (E, A)),
-        "settle_step": settle.astype(np.int64),
-        "finite": np.ones(E, dtype=bool),
-    }
-    bad = np.array(sorted(diverged), dtype=int)
-    if bad.size:
-        summaries["finite"][bad] = False
-        for name in ("mean_surprise", "mean_goal_nll", "final_position", "final_error", "final_control"):
-            # A diverged episode may hold finite garbage (its trace blew up elsewhere) as well as NaN/inf.
-            summaries[name][bad] = 1e6
-            summaries[name][bad[::2], 0] = np.nan
-            summaries[name][bad[1::2], -1] = np.inf
-        summaries["settle_step"][bad] = 5  # garbage that must not be counted
-    ok = summaries["finite"]
-    traces = {"surprise": surprise, "goal_nll": 0.5 * (y - goal) ** 2 + 0.919, "position": y, "control": y * 0.1}
-    per_step = {
-        f: {"s1": traces[f][ok].sum(axis=0), "s2": (traces[f][ok] ** 2).sum(axis=0), "n": np.full(T, int(ok.sum()))}
-        for f in PER_STEP_FIELDS
-    }
-    return summaries, per_step
+def test_tests_match_the_pre_redesign_code_on_random_inputs():
+    rng = np.random.default_rng(31)
+    for n in rng.integers(1, 300, 400):
+        d = random_differences(rng, int(n))
+        for new_p, old_p, rtol in ((sign_test_p(d), old.sign_test_p(d), SIGN_RTOL_SMALL_N),
+                                   (wilcoxon_p(d), old.wilcoxon_p(d), WILCOXON_RTOL)):
+            if old_p is None:
+                assert new_p is None
+            else:
+                assert type(new_p) is float and new_p == pytest.approx(old_p, rel=rtol, abs=0.0), (n, new_p, old_p)
 
 
-def test_condition_summary_excludes_and_counts_diverged():
-    rng = np.random.default_rng(21)
-    summ, ps = fake_condition(rng, E=60, diverged=(3, 10, 59))
-    out = condition_summary(summ, ps)
-    text = dumps_strict(out)
-    assert "NaN" not in text and "Infinity" not in text
-    assert out["episodes"] == 60 and out["diverged"] == 3
-    ok = summ["finite"]
-    assert len(out["agents"]) == 2
-    for i, agent in enumerate(out["agents"]):
-        assert agent["agent"] == i
-        for name in ("mean_surprise", "mean_goal_nll", "final_position", "final_error", "final_control"):
-            assert agent[name]["n"] == 57
-            assert agent[name]["mean"] == pytest.approx(summ[name][ok, i].mean())
-        s = summ["settle_step"][ok, i]
-        settled = s[s >= 1]
-        assert agent["settled"] == proportion_ci(int(settled.size), 57)
-        assert agent["settle_step"]["n"] == settled.size
-        if settled.size:
-            assert agent["settle_step"]["mean"] == pytest.approx(settled.mean())
-            assert agent["settle_step_median"] == pytest.approx(float(np.median(settled)))
-    assert set(out["per_step"]) == set(PER_STEP_FIELDS)
-    m = np.array(out["per_step"]["position"]["mean"], dtype=float)
-    assert m.shape == (12, 2) and np.all(np.isfinite(m))
+def test_wilson_matches_the_pre_redesign_code_at_every_k():
+    for n in (1, 2, 3, 10, 57, 100, 999, 2000):
+        for k in range(n + 1):
+            new, ref = proportion_ci(k, n), old.proportion_ci(k, n)
+            assert new["share"] == ref["share"] and new["n"] == ref["n"]
+            assert new["ci95"] == pytest.approx(ref["ci95"], rel=0.0, abs=WILSON_ATOL), (k, n)
+            lo, hi = new["ci95"]
+            assert type(lo) is float and type(hi) is float
+            assert 0.0 <= lo <= k / n <= hi <= 1.0
+            assert (lo == 0.0) == (k == 0) and (hi == 1.0) == (k == n), (k, n, lo, hi)  # exact ends, only there
+    n = 10**6
+    for k in (1, 2, 17, n // 2, n - 1):
+        assert proportion_ci(k, n)["ci95"] == pytest.approx(old.proportion_ci(k, n)["ci95"], rel=0.0, abs=WILSON_ATOL)
 
 
-def test_condition_summary_settle_never_and_all_diverged():
-    rng = np.random.default_rng(22)
-    summ, ps = fake_condition(rng, E=20)
-    summ["settle_step"][:] = -1
-    out = condition_summary(summ, ps)
-    dumps_strict(out)
-    for agent in out["agents"]:
-        assert agent["settled"]["share"] == 0.0 and agent["settled"]["ci95"][0] == 0.0
-        assert agent["settle_step"] == {"mean": None, "se": None, "ci95": [None, None], "n": 0}
-        assert agent["settle_step_median"] is None
-    # Every episode diverged: counts only, and no number leaks.
-    summ, _ = fake_condition(rng, E=5, diverged=range(5))
-    T, A = 12, 2
-    empty_ps = {f: {"s1": np.zeros((T, A)), "s2": np.zeros((T, A)), "n": np.zeros(T, int)} for f in PER_STEP_FIELDS}
-    out = condition_summary(summ, empty_ps)
-    dumps_strict(out)
-    assert out["diverged"] == 5
-    for agent in out["agents"]:
-        assert agent["mean_surprise"]["mean"] is None
-        assert agent["settled"]["share"] is None
-    assert out["per_step"]["surprise"]["mean"][0] == [None, None]
+def test_p_values_are_plain_floats_in_the_unit_interval():
+    balanced = np.array([1.0, -1.0] * 20)  # k = n / 2: sign-test p is exactly 1
+    assert sign_test_p(balanced) == 1.0 and type(sign_test_p(balanced)) is float
+    assert wilcoxon_p(balanced) == 1.0  # W+ = E: z = 0
+    assert wilcoxon_p([1.0]) == 1.0 and sign_test_p([1.0]) == 1.0  # one difference: no evidence
+    rng = np.random.default_rng(32)
+    for n in (2, 5, 30, 500):
+        for shift in (0.0, 0.5, 3.0):
+            d = rng.normal(shift, 1.0, n)
+            for p in (sign_test_p(d), wilcoxon_p(d)):
+                assert type(p) is float and 0.0 <= p <= 1.0
 
 
-def test_summarize_pairs_by_row_and_excludes_either_divergence():
-    rng = np.random.default_rng(23)
-    E = 80
-    coupled = fake_condition(rng, E=E, diverged=(0, 7))
-    uncoupled = fake_condition(rng, E=E, diverged=(7, 30, 31), shift=0.5)
-    out = summarize({"coupled": coupled, "uncoupled": uncoupled})
-    text = dumps_strict(out)
-    assert "NaN" not in text
-    assert set(out["conditions"]) == {"coupled", "uncoupled"}
-    assert out["conditions"]["coupled"]["diverged"] == 2
-    assert out["conditions"]["uncoupled"]["diverged"] == 3
-    pr = out["paired"]
-    assert pr["first"] == "coupled" and pr["second"] == "uncoupled"
-    assert pr["episodes"] == E - 4  # rows 0, 7, 30, 31
-    ok = coupled[0]["finite"] & uncoupled[0]["finite"]
-    for i, agent in enumerate(pr["agents"]):
-        assert agent["agent"] == i
-        for name in ("mean_surprise", "mean_goal_nll", "final_error"):
-            ref = paired(coupled[0][name][ok, i], uncoupled[0][name][ok, i])
-            assert agent[name] == ref
-            assert agent[name]["n"] == E - 4
-    assert out["paired"]["agents"][0]["mean_surprise"]["diff"]["mean"] > 0  # uncoupled shifted up
-    # Without both names of the pair there is no paired block; a custom pair works.
-    assert "paired" not in summarize({"coupled": coupled})
-    custom = summarize({"a": uncoupled, "b": coupled}, pair=("b", "a"))
-    assert custom["paired"]["first"] == "b" and custom["paired"]["episodes"] == E - 4
-    with pytest.raises(ValueError):
-        summarize({"coupled": coupled, "uncoupled": fake_condition(rng, E=E - 1)})
-
-
-# ----------------------------------------------------------------------------- Markdown
-
-
-def test_summary_markdown_renders_tables():
-    rng = np.random.default_rng(24)
-    out = summarize({"coupled": fake_condition(rng, A=3), "uncoupled": fake_condition(rng, A=3, shift=0.4)})
-    md = summary_markdown(out, title="my run")
-    assert md.startswith("# my run")
-    assert "coupled" in md and "uncoupled" in md
-    lines = md.splitlines()
-    for agent in range(3):
-        rows = [ln for ln in lines if ln.startswith(f"| {agent} |")]
-        assert len(rows) == 2 + 3  # one per condition table, three paired metrics
-    for ln in lines:
-        if ln.startswith("| ") and not ln.startswith("| agent"):
-            assert ln.count("|") == 7
-    p = out["paired"]["agents"][0]["mean_surprise"]["sign_test_p"]
-    assert f"{p:.1e}" in md
-    m = out["conditions"]["coupled"]["agents"][1]["mean_surprise"]
-    assert f"{m['mean']:.3g} [{m['ci95'][0]:.3g}, {m['ci95'][1]:.3g}]" in md
-    assert "Episodes: 60, diverged: 0" in md
-
-
-def test_summary_markdown_tolerates_none_and_no_pair():
-    rng = np.random.default_rng(25)
-    summ, ps = fake_condition(rng, E=4, diverged=range(4))
-    out = summarize({"only": (summ, ps)})
-    md = summary_markdown(out)
-    assert "only" in md and "n/a" in md and "Paired" not in md
-    out = summarize({"coupled": fake_condition(rng), "uncoupled": fake_condition(rng)})
-    out["paired"]["agents"][0]["mean_surprise"]["sign_test_p"] = None
-    out["paired"]["agents"][0]["final_error"] = None
-    out["conditions"]["coupled"]["agents"][0]["settle_step_median"] = None
-    out["conditions"]["coupled"]["agents"][1]["mean_goal_nll"] = None
-    md = summary_markdown(out)
-    assert md.count("n/a") >= 5
-    assert len([ln for ln in md.splitlines() if ln.startswith("| 0 |")]) == 2 + 3
-    assert summary_markdown({}).startswith("# carx-jax summary")
-
-
-def test_everything_is_plain_python():
-    """No numpy scalar anywhere in a summary (json.dumps rejects them)."""
-    rng = np.random.default_rng(26)
-    out = summarize({"coupled": fake_condition(rng), "uncoupled": fake_condition(rng)})
-
-    def walk(x):
-        if isinstance(x, dict):
-            assert all(type(k) is str for k in x)
-            for v in x.values():
-                walk(v)
-        elif isinstance(x, list):
-            for v in x:
-                walk(v)
-        else:
-            assert x is None or type(x) in (bool, int, float, str), type(x)
-            if type(x) is float:
-                assert math.isfinite(x)
-
-    walk(out)
-    dumps_strict(out)
-    assert stats.Z95 == Z95
+def test_tests_drop_non_finite_values():
+    rng = np.random.default_rng(33)
+    d = np.round(rng.normal(0.2, 1.0, 200) * 4) / 4
+    dirty = np.concatenate([d[:50], [np.nan, np.inf], d[50:], [-np.inf]])
+    assert sign_test_p(dirty) == sign_test_p(d)
+    assert wilcoxon_p(dirty) == wilcoxon_p(d)
+    assert wilcoxon_p(np.concatenate([d, np.zeros(30)])) == wilcoxon_p(d)  # zeros dropped (zero_method "wilcox")
