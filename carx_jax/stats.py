@@ -22,10 +22,15 @@ of plain Python ``float``/``int``/``list``/``dict``/``None`` and serialises with
 
 Lower is better for every metric summarised here, so in a paired comparison
 ``diff = second - first > 0`` means ``first`` did better.
+
+Building a whole run's :class:`carx_jax.summary.Summary` lives in
+:mod:`carx_jax.aggregate` (:func:`summarize`) and its Markdown in
+:mod:`carx_jax.tables` (:func:`summary_markdown`); both are re-exported here.
 """
 
 from __future__ import annotations
 
+import importlib
 import math
 from typing import Any
 
@@ -285,7 +290,21 @@ def paired(first: Any, second: Any) -> dict[str, Any]:
     }
 
 
+_LAZY = {"summarize": "carx_jax.aggregate", "summary_markdown": "carx_jax.tables",
+         "SUMMARY_FIELDS": "carx_jax.aggregate", "PAIRED_FIELDS": "carx_jax.aggregate"}
+
+
+def __getattr__(name: str) -> Any:
+    # The summary builders import this module, so they are re-exported lazily (PEP 562)
+    # rather than imported at the top, which would be circular.
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 __all__ = [
+    "PAIRED_FIELDS",
+    "SUMMARY_FIELDS",
     "Z95",
     "mean_ci",
     "paired",
@@ -293,5 +312,7 @@ __all__ = [
     "per_step_ci",
     "proportion_ci",
     "sign_test_p",
+    "summarize",
+    "summary_markdown",
     "wilcoxon_p",
 ]

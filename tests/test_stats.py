@@ -2,7 +2,7 @@
 edge cases. The sign test, the Wilcoxon test and the Wilson interval are scipy.stats
 behind our wrappers; these tests say what their numbers must be, and compare them with
 the pre-redesign hand-written code (tests/reference_stats_v1.py). Summaries and their
-Markdown are being redesigned (any number of conditions) and are not importable here.
+Markdown are tested in test_aggregate.py and test_tables.py.
 
 Simulation tolerances are explicit: a rate estimated from R independent replications
 must lie within 4.5 binomial standard errors, sqrt(q (1 - q) / R), of its target q.
@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 import reference_stats_v1 as old
+from carx_jax import aggregate, stats, tables
 from carx_jax.stats import (
     Z95,
     mean_ci,
@@ -465,3 +466,16 @@ def test_tests_drop_non_finite_values():
     assert sign_test_p(dirty) == sign_test_p(d)
     assert wilcoxon_p(dirty) == wilcoxon_p(d)
     assert wilcoxon_p(np.concatenate([d, np.zeros(30)])) == wilcoxon_p(d)  # zeros dropped (zero_method "wilcox")
+
+
+def test_stats_re_exports_the_summary_builders():
+    from carx_jax.stats import PAIRED_FIELDS, SUMMARY_FIELDS, summarize, summary_markdown
+
+    assert summarize is aggregate.summarize and summary_markdown is tables.summary_markdown
+    assert SUMMARY_FIELDS == aggregate.SUMMARY_FIELDS and PAIRED_FIELDS == aggregate.PAIRED_FIELDS
+    assert set(stats.__all__) >= {"mean_ci", "proportion_ci", "per_step_ci", "sign_test_p", "wilcoxon_p",
+                                  "paired", "summarize", "summary_markdown", "Z95"}
+    for name in stats.__all__:
+        assert getattr(stats, name) is not None
+    with pytest.raises(AttributeError, match="no_such_thing"):
+        stats.no_such_thing  # noqa: B018
