@@ -1,12 +1,13 @@
 """carx-jax-report: sweep.csv and plots from a (synthetic) Hydra multirun folder."""
 
 import csv
+import dataclasses
 import json
 import subprocess
 import sys
 
 import pytest
-from sweep_builder import (CONDITIONS, METRICS, PAIRED, PAIRED_HALF, TASK, HALF, make_summary, paired_value,
+from sweep_builder import (CONDITIONS, HALF, METRICS, PAIRED, PAIRED_HALF, TASK, make_summary, paired_value,
                            set_path, settled_share, value, write_job)
 
 from carx_jax import report
@@ -222,7 +223,7 @@ def test_lines_per_condition_with_stable_colours(drawn):
     assert all(len(v) == 1 for v in colours.values())  # one colour per condition
     assert len({v.pop() for v in colours.values()}) == 4
     other = legend(drawn["control_effort__plant.obs_noise_var.png"])
-    assert {k: v for k, v in other.items()} == lines  # the same colours in another plot
+    assert other == lines  # the same labels and colours in another plot
     # Panels are titled by the task's outputs; the numeric key is on a log axis (1e-6 .. 1e-2).
     assert [ax.get_title() for ax in fig.axes] == list(TASK.outputs)
     assert fig.axes[0].get_xscale() == "log"
@@ -267,7 +268,7 @@ def test_aggregate_returns_typed_rows(sweep):
     rows = report.aggregate(root)
     assert len(rows) == 51
     assert list(rows[0]) == header
-    r = [r for r in rows if r["job"] == "1" and r["condition"] == REF and r["agent"] == 0][0]
+    r = next(r for r in rows if r["job"] == "1" and r["condition"] == REF and r["agent"] == 0)
     assert r["mean_surprise"] == value(1, 0, 0, "mean_surprise")
     assert r["mean_goal_nll_lo"] == value(1, 0, 0, "mean_goal_nll") - HALF
     assert r["plant.obs_noise_var"] == 1e-4 and r["agent.memory_y"] == 2 and r["episodes"] == 20
@@ -479,7 +480,7 @@ def test_python_m_runs_the_command(tmp_path):
     root = tmp_path / "m"
     write_job(root, "0", ["a=1"], make_summary(0, agents=1))
     out = subprocess.run([sys.executable, "-m", "carx_jax.report", str(root)], capture_output=True, text=True,
-                         timeout=120)
+                         timeout=120, check=False)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().endswith("wrote " + str(root / "sweep.csv") + " and 0 plots")
 
@@ -487,3 +488,17 @@ def test_python_m_runs_the_command(tmp_path):
 def test_public_api():
     assert report.main is report.cli.main and report.write_report is report.cli.write_report
     assert report.aggregate is table.aggregate
+
+
+def test_a_pair_without_the_reference_is_left_out_with_a_warning(tmp_path):
+    root = tmp_path / "m"
+    s = make_summary(0, agents=1)
+    odd = dataclasses.replace(s.paired[1], first="uncoupled_efe")  # zero_u against uncoupled_efe
+    write_job(root, "0", ["a=1"], dataclasses.replace(s, paired=(s.paired[0], odd, s.paired[2])))
+    result = report.write_report(root)
+    (w,) = result["warnings"]
+    assert w == ("job 0: summary.json compares 'zero_u' with 'uncoupled_efe', not with the reference "
+                 "'coupled_efe'; sweep.csv leaves that pair out")
+    by_condition = {r["condition"]: r for r in report.aggregate(root)}
+    assert by_condition["zero_u"]["paired_mean_goal_nll_diff"] is None
+    assert by_condition["constant_u"]["paired_mean_goal_nll_diff"] == paired_value(0, 3, 0, "mean_goal_nll")

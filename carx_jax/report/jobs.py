@@ -144,6 +144,8 @@ def _summary(d: pathlib.Path, name: str, problems: list[str]) -> tuple[Summary |
         summary = Summary.load(d / SUMMARY_FILE)
     except SummaryError as err:
         return None, str(err)
+    except Exception as err:  # noqa: BLE001 - a summary.py check that is missing must not stop the report
+        return None, f"{d / SUMMARY_FILE}: does not load ({type(err).__name__}: {err})"
     for p in summary.paired:
         if p.first != summary.reference:
             problems.append(f"job {name}: {SUMMARY_FILE} compares {p.second!r} with {p.first!r}, not with the "

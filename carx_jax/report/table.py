@@ -177,10 +177,9 @@ def _cell(x: Any) -> str:
 def write_csv(path: str | os.PathLike, columns: Sequence[str], table: Sequence[dict]) -> pathlib.Path:
     """Write ``table`` as CSV with a header (None: an empty cell), atomically."""
     path = pathlib.Path(path)
-    with atomic_path(path) as tmp:
-        with open(tmp, "w", newline="", encoding="utf-8") as fh:
-            w = csv.writer(fh, lineterminator="\n")
-            w.writerow(columns)
-            for r in table:
-                w.writerow([_cell(r.get(c)) for c in columns])
+    with atomic_path(path) as tmp, open(tmp, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(columns)
+        for r in table:
+            w.writerow([_cell(r.get(c)) for c in columns])
     return path
