@@ -28,6 +28,7 @@ from carx_jax.config import (  # noqa: E402
 from carx_jax.controllers import Context, Controller  # noqa: E402
 from carx_jax.episode import episode_noise, rollout, rollout_condition, simulate  # noqa: E402
 from carx_jax.plants import Plant, Signals  # noqa: E402
+from carx_jax.results import load_run, load_sweep  # noqa: E402
 from carx_jax.summary import Summary  # noqa: E402
 from carx_jax.types import Trajectory  # noqa: E402
 
@@ -49,6 +50,8 @@ __all__ = [
     "Trajectory",
     "episode_noise",
     "load_config",
+    "load_run",
+    "load_sweep",
     "rollout",
     "rollout_condition",
     "simulate",

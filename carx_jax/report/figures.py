@@ -55,8 +55,10 @@ _STYLES = (("-", "o"), ("--", "s"), (":", "^"), ("-.", "D"))
 
 
 def condition_colors(names: Iterable[str]) -> dict[str, str]:
-    """A colour per condition name: the k-th distinct name gets the k-th tab10 colour (cycling)."""
-    return {n: _PALETTE[k % len(_PALETTE)] for k, n in enumerate(dict.fromkeys(names))}
+    """The run figures' colour of each condition (:func:`carx_jax.plots.condition_colors`)."""
+    from carx_jax.plots import condition_colors as colors
+
+    return colors(list(dict.fromkeys(names)))
 
 
 def use_log(xs: Sequence[float]) -> bool:
