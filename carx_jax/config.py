@@ -141,13 +141,15 @@ class ExperimentConfig:
     def reference(self) -> str:
         return self.stats.reference if self.stats.reference is not None else self.conditions[0].name
 
-    def condition(self, name: str) -> ConditionConfig:
+    def condition(self, name: str | ConditionConfig) -> ConditionConfig:
+        """The condition of that name (a ConditionConfig is taken by its name)."""
+        name = name.name if isinstance(name, ConditionConfig) else name
         for c in self.conditions:
             if c.name == name:
                 return c
         raise ConfigError("condition", name, f"must be one of {', '.join(self.condition_names)}")
 
-    def settings(self, name: str) -> Any:
+    def settings(self, name: str | ConditionConfig) -> Any:
         """The effective settings of a condition's controller: its base section plus the preset's values."""
         return conditions.settings_of(self.condition(name), self._section)
 
@@ -159,7 +161,7 @@ class ExperimentConfig:
                                    goal_var=tuple(self.agent.goal_var), steps=self.steps, dtype=self.dtype,
                                    where="condition" if name is None else f"condition {name}")
 
-    def with_condition(self, name: str) -> ExperimentConfig:
+    def with_condition(self, name: str | ConditionConfig) -> ExperimentConfig:
         """This config with only the named condition and, for an ARX-EFE one, ``agent`` set to its settings."""
         cond = self.condition(name)
         agent = self.settings(name) if controllers.entry(cond.controller).section == "agent" else self.agent

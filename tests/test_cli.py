@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-FIELDS = ("y", "u", "z", "pred_mean", "pred_var", "surprise", "goal_nll")
+FIELDS = ("y", "u", "z", "pred_mean", "pred_var", "surprise", "goal_nll", "efe")
 
 
 def run_cli(tmp_path, *overrides, log_compiles=False):
@@ -35,16 +35,18 @@ def test_cli_writes_summary_trajectories_and_figures(tmp_path):
         s = cond["agents"][0]["mean_surprise"]
         assert s["ci95"][0] <= s["mean"] <= s["ci95"][1] and s["n"] == 8
     assert summary["config"]["episodes"] == 8
-    paired = summary["paired"]
+    (paired,) = summary["paired"]
     assert (paired["first"], paired["second"]) == ("coupled", "uncoupled") and len(paired["agents"]) == 2
+    assert summary["reference"] == "coupled" and summary["condition_order"] == ["coupled", "uncoupled"]
     assert "## Paired" in (run / "summary.md").read_text()
     data = np.load(run / "trajectories.npz")
     for cond in ("coupled", "uncoupled"):
         for f in FIELDS:
-            assert data[f"{cond}_{f}"].shape == (5, 12, 2)  # mc.keep_trajectories=5
+            assert data[f"{cond}/{f}"].shape == (5, 12, 2)  # mc.keep_trajectories=5
     np.testing.assert_allclose(data["time"], 1.2 * np.arange(1, 13))
     episodes = np.load(run / "episodes.npz")
-    assert episodes["coupled_mean_surprise"].shape == (8, 2) and episodes["uncoupled_finite"].shape == (8,)
+    assert episodes["coupled/mean_surprise"].shape == (8, 2) and episodes["uncoupled/finite"].shape == (8,)
+    assert episodes["coupled/control_effort"].shape == (8, 2)
     for name in ("observations", "controls", "goal_alignment", "surprise", "mc_surprise", "mc_goal_alignment",
                  "mc_position", "mc_control", "mc_paired_differences"):
         assert (run / f"{name}.png").stat().st_size > 10_000, name

@@ -9,7 +9,8 @@ import pytest
 
 import carx_jax
 from carx_jax import ConfigError, load_config
-from carx_jax.episode import batched_episodes
+from carx_jax import episode
+from carx_jax.engine import program
 
 
 def test_yaml_defaults_equal_dataclass_defaults():
@@ -63,14 +64,14 @@ BAD = [
 
 @pytest.mark.parametrize("overrides,field,hint", BAD, ids=[b[0][0] for b in BAD])
 def test_bad_values_raise_clear_error_before_compile(overrides, field, hint):
-    before = batched_episodes.cache_info().currsize
+    before = len(episode._BATCH_PROGRAMS), len(program._COMPILED)
     with pytest.raises(ConfigError) as info:
         load_config(overrides)
     msg = str(info.value)
     assert msg.startswith(field), msg
     assert hint in msg, msg
     assert "\n" not in msg
-    assert batched_episodes.cache_info().currsize == before
+    assert (len(episode._BATCH_PROGRAMS), len(program._COMPILED)) == before  # nothing built, nothing compiled
 
 
 def test_replace_validates_too():
@@ -89,12 +90,14 @@ def test_configs_ship_with_a_plain_install(tmp_path):
         check=True, cwd=tmp_path, capture_output=True,
     )
     code = (
-        "import carx_jax, carx_jax.config as c; "
+        "import carx_jax, carx_jax.conditions as c; "
+        "import carx_jax.plots, carx_jax.report, carx_jax.engine.program, carx_jax.controllers.zero; "
         "assert c.config_dir().startswith(%r), c.config_dir(); "
-        "cfg = carx_jax.load_config(['experiment=published_code']); "
-        "print(cfg.plant.integrator, cfg.agent.efe_form)" % str(target)
+        "assert all(m.__file__.startswith(%r) for m in (carx_jax.plots, carx_jax.report, carx_jax.engine.program)); "
+        "cfg = carx_jax.load_config(['experiment=published_code', 'conditions=[coupled,zero,constant]']); "
+        "print(cfg.plant.integrator, cfg.agent.efe_form, *cfg.condition_names)" % (str(target), str(target))
     )
     env = {**os.environ, "PYTHONPATH": str(target)}
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["legacy", "legacy"]
+    assert out.stdout.split() == ["legacy", "legacy", "coupled", "zero", "constant"]

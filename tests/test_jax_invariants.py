@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import carx_jax
+from carx_jax import controllers, plants
 from carx_jax import episode as ro
 
 CFG = carx_jax.ExperimentConfig(episodes=6, steps=25)
@@ -16,25 +17,34 @@ def _fields(traj):
     return {f: np.asarray(getattr(traj, f)) for f in traj._fields}
 
 
+def parts(cfg):
+    """The plant and the paper agent (cfg.agent) of a config, as the engine builds them."""
+    return plants.build(cfg.plant, jnp.float64), controllers.build("arx_efe", cfg.agent, cfg.context())
+
+
 def test_jit_equals_no_jit():
-    spec, params = ro.make_spec(CFG), ro.make_params(CFG)
+    plant, ctrl = parts(CFG)
+    goal = ro.goal_of(CFG, jnp.float64)
     noise = ro.episode_noise(3, [0, 1], CFG.steps, 2)
-    episode = ro.make_episode(spec)
+    fns = ro.episode_functions(plant, ctrl)
+
+    def one(n):
+        pp, cp = plant.params, ctrl.params
+        carry = fns.start(pp, cp, n[0])
+        return ro.scan_steps(fns, pp, fns.prepare(pp), cp, goal, carry, n[1:], None, None)[2]
+
     with jax.disable_jit():
-        eager = [episode(params, noise[e]) for e in range(2)]
-    jitted = ro.batched_episodes(spec)(params, noise)
+        eager = [one(noise[e]) for e in range(2)]
+    jitted = ro.batch_program(plant, ctrl)(plant.params, ctrl.params, goal, noise, None, None)
     for e in range(2):
-        for f in jitted._fields:
-            np.testing.assert_allclose(
-                np.asarray(getattr(jitted, f))[e], np.asarray(getattr(eager[e], f)), rtol=1e-11, atol=1e-12
-            )
+        for f, a in zip(jax.tree.leaves(jitted), jax.tree.leaves(eager[e])):
+            np.testing.assert_allclose(np.asarray(f)[e], np.asarray(a), rtol=1e-11, atol=1e-12)
         np.testing.assert_array_equal(np.asarray(jitted.u)[e], np.asarray(eager[e].u))  # same choices
 
 
 def test_second_call_does_not_recompile():
-    cfg = dataclasses.replace(CFG, steps=17)  # a spec no other test compiles
-    spec = ro.make_spec(cfg)
-    fn = ro.batched_episodes(spec)
+    cfg = dataclasses.replace(CFG, steps=17)  # a layout no other test compiles
+    fn = ro.batch_program(*parts(cfg))
     carx_jax.simulate(cfg)
     size = fn._cache_size()
     assert size == 1
@@ -45,7 +55,7 @@ def test_second_call_does_not_recompile():
         agent=dataclasses.replace(cfg.agent, eta=0.5, goal_mean=(0.3, 0.1)),
         plant=dataclasses.replace(cfg.plant, obs_noise_var=1e-3, mass=(2.0, 1.0)),
     )
-    assert ro.make_spec(other) == spec
+    assert ro.batch_program(*parts(other)) is fn
     carx_jax.simulate(other)
     assert fn._cache_size() == size
 

@@ -13,6 +13,8 @@ import pytest
 import carx_jax
 from carx_jax import episode
 from carx_jax import montecarlo as mc
+from carx_jax.engine import plan as engine_plan
+from carx_jax.engine import runfolder
 from carx_jax.types import Trajectory
 
 STEPS = 30
@@ -52,7 +54,7 @@ def test_results_are_bit_identical_for_any_chunk_size(reference):
 
 def test_chunked_run_equals_one_rollout(reference):
     """The chunked engine gives the rollout's numbers, and its summaries follow from them."""
-    for cond in BASE.conditions:
+    for cond in BASE.condition_names:
         traj = carx_jax.simulate(BASE.with_condition(cond))
         kept = reference[cond].kept
         for f in Trajectory._fields:
@@ -95,10 +97,11 @@ def test_summaries_and_step_sums_are_sequential_sums_to_the_bit():
     # unstable plant, loud sensor: some of the 45 episodes blow up, some do not (6 finite, seen)
     plant = dataclasses.replace(BASE.plant, damping=(-1.2, -1.2), dt=0.05, obs_noise_var=1.0)
     cfg = dataclasses.replace(BASE, steps=60, plant=plant, conditions=("coupled",))
-    r = mc.run(with_mc(cfg, chunk_size=45))["coupled"]  # one chunk: 46 rows summed at once on the host
+    r = mc.run(with_mc(cfg, chunk_size=45))["coupled"]  # one chunk: 45 episodes folded at once on the device
     traj = carx_jax.simulate(cfg.with_condition("coupled"))
-    finite = np.array([all(np.isfinite(np.asarray(getattr(traj, f))[e]).all() for f in Trajectory._fields)
-                       for e in range(cfg.episodes)])
+    noise = episode.episode_noise(cfg.seed, np.arange(cfg.episodes), cfg.steps, 2)
+    fields = episode.rollout_condition(cfg, "coupled", noise)  # every recorded field, the EFE among them
+    finite = np.array([all(np.isfinite(v[e]).all() for v in fields.values()) for e in range(cfg.episodes)])
     assert 0 < finite.sum() < cfg.episodes  # both kinds present
     np.testing.assert_array_equal(r.summaries["finite"], finite)
     s, z, u = np.asarray(traj.surprise), np.asarray(traj.z), np.asarray(traj.u)
@@ -115,11 +118,10 @@ def test_summaries_and_step_sums_are_sequential_sums_to_the_bit():
 def test_chunk_noise_program_draws_episode_noise_to_the_bit():
     """The chunk's noise program (compiled on its own, at -O1 on a CPU) gives the same
     draws as ``episode.episode_noise``, time-major."""
-    specs = tuple(episode.make_spec(BASE.with_condition(c)) for c in BASE.conditions)
-    params = mc.condition_params(specs, [episode.make_params(BASE.with_condition(c)) for c in BASE.conditions])
-    prog = mc.compile_program(specs, 1, 0, params, jnp.asarray(0.1), 16)
+    plan = engine_plan.make_plan([with_mc(BASE, shard=False)], vectorize=False)
+    prog = engine_plan.compile_plan(plan, engine_plan.device_acc(plan, [[plan.empty_acc(g) for g in plan.groups]]))
     ids = np.arange(100, 116)
-    got = np.asarray(prog.noise(jnp.uint32(7), jnp.asarray(ids, jnp.uint32)))
+    got = np.asarray(prog.noise(jnp.uint32(7), jnp.asarray(ids, jnp.uint32)).obs)
     want = np.asarray(episode.episode_noise(7, ids, STEPS, 2))
     np.testing.assert_array_equal(got, np.moveaxis(want, 1, 0))
 
@@ -151,7 +153,7 @@ def test_resume_after_interrupt_gives_the_uninterrupted_numbers(tmp_path, refere
     chunks = sorted(p.name for p in (tmp_path / "chunks").iterdir())
     assert chunks == ["chunk_000000.npz", "chunk_000001.npz"]
     loaded = []
-    monkeypatch.setattr(mc, "_load_chunk", lambda path, f=mc._load_chunk: loaded.append(path.name) or f(path))
+    monkeypatch.setattr(runfolder, "load_chunk", lambda path, f=runfolder.load_chunk: loaded.append(path.name) or f(path))
     assert_identical(reference, mc.run(BASE, run_dir=tmp_path))
     assert loaded == chunks  # continued from the saved chunks instead of starting over
     assert len(list((tmp_path / "chunks").iterdir())) == 3
@@ -190,8 +192,8 @@ def test_diverged_episodes_are_flagged_and_excluded():
     from carx_jax import stats
 
     summary = stats.summarize({"coupled": (r.summaries, r.per_step)})
-    assert summary["conditions"]["coupled"]["diverged"] == int((~finite).sum())
-    json.dumps(summary, allow_nan=False)  # no NaN leaks into the summary
+    assert summary.conditions["coupled"].diverged == int((~finite).sum())
+    json.dumps(summary.to_json(), allow_nan=False)  # no NaN leaks into the summary
 
 
 def test_progress_bar_and_log_lines(caplog):

@@ -23,8 +23,10 @@ import numpy as np
 import pytest
 
 import carx_jax
-from carx_jax import episode, experiment, io, montecarlo
+from carx_jax import controllers, episode, experiment, io, montecarlo, plants
+from carx_jax.controllers import arx_efe
 from carx_jax.config import ExperimentConfig
+from carx_jax.types import Trajectory
 
 RESULT_FILES = ("summary.json", "summary.md", "trajectories.npz", "episodes.npz")
 # long enough (about 190 chunks) that a signal sent after the third chunk file lands mid-run
@@ -283,19 +285,21 @@ def test_diverging_episodes_are_counted_and_excluded_through_the_cli(tmp_path, c
     assert res.returncode == 0, res.stderr
     summary = strict_json(run_dir / "summary.json")  # no NaN or Infinity anywhere
     eps = np.load(run_dir / "episodes.npz")
-    finite = {c: eps[f"{c}_finite"] for c in ("coupled", "uncoupled")}
+    finite = {c: eps[f"{c}/finite"] for c in ("coupled", "uncoupled")}
     for c, ok in finite.items():
         cond = summary["conditions"][c]
         assert cond["diverged"] == int((~ok).sum())
         assert 0 < cond["diverged"] < 64, "the setting should make some, not all, episodes diverge"
         for a, agent in enumerate(cond["agents"]):
-            vals = eps[f"{c}_mean_surprise"][:, a]
+            vals = eps[f"{c}/mean_surprise"][:, a]
             assert agent["mean_surprise"]["n"] == ok.sum()
             assert agent["mean_surprise"]["mean"] == pytest.approx(float(vals[ok].mean()), rel=1e-12)
         means = np.asarray(cond["per_step"]["surprise"]["mean"], dtype=float)  # (steps, agents), finite episodes
         assert means.shape == (60, 2) and np.all(np.isfinite(means))
     both = finite["coupled"] & finite["uncoupled"]
-    for agent in summary["paired"]["agents"]:
+    (pair,) = summary["paired"]
+    assert (pair["first"], pair["second"]) == ("coupled", "uncoupled")
+    for agent in pair["agents"]:
         assert agent["mean_surprise"]["n"] == both.sum()
     assert "diverged" in (run_dir / "summary.md").read_text()
 
@@ -305,20 +309,21 @@ def test_diverging_episodes_are_counted_and_excluded_through_the_cli(tmp_path, c
 
 def final_beliefs(cfg, n_episodes=8):
     """The beliefs after the last step of ``n_episodes`` episodes (the engine's own step function)."""
-    spec = episode.make_spec(cfg)
-    layout = episode.layout_spec(spec)
-    fns = episode.episode_functions(layout)
-    mask = episode.features(spec)
-    params = episode.make_params(cfg)._replace(features=jnp.asarray(mask))
+    plant = plants.build(cfg.plant, jnp.float64)
+    ctrl = controllers.build("arx_efe", cfg.agent, cfg.context())
+    fns = episode.episode_functions(plant, ctrl)
+    goal = episode.goal_of(cfg, jnp.float64)
     noise = episode.episode_noise(cfg.seed, np.arange(n_episodes), cfg.steps, cfg.n_agents, cfg.dtype)
 
     def one(noise_e):
-        prepared = fns.prepare(params)
-        body = lambda carry, xs: fns.step(params, prepared, carry, *xs)  # noqa: E731
-        carry, traj = jax.lax.scan(body, fns.start(params, noise_e[0]), (noise_e[1:], params.log_norm))
-        return carry.beliefs, traj
+        pp, cp = plant.params, ctrl.params
+        carry = fns.start(pp, cp, noise_e[0])
+        carry, _, steps = episode.scan_steps(fns, pp, fns.prepare(pp), cp, goal, carry, noise_e[1:], None, None)
+        return carry.ctrl.beliefs, steps
 
-    return jax.jit(jax.vmap(one))(noise)
+    beliefs, steps = jax.jit(jax.vmap(one))(noise)
+    return beliefs, Trajectory(y=steps.y, u=steps.u, z=steps.z, pred_mean=steps.info.pred_mean,
+                               pred_var=steps.info.pred_var, surprise=steps.info.surprise, goal_nll=steps.goal_nll)
 
 
 @pytest.mark.parametrize("coupled", [True, False], ids=["coupled", "uncoupled"])
@@ -335,7 +340,7 @@ def test_ten_thousand_steps_keep_the_precision_spd_and_beta_positive(coupled):
     assert np.all(np.asarray(beliefs.alpha) == cfg.agent.alpha0 + 0.5 * cfg.steps)  # exact: halves add exactly
     assert np.all(np.asarray(traj.pred_var) > 0) and np.all(np.isfinite(np.asarray(traj.surprise)))
     if not coupled:  # the other agents' slots kept the prior to the bit, 10 000 updates later
-        own = episode.features(episode.make_spec(cfg))
+        own = arx_efe.feature_mask(cfg.agent, cfg.n_agents)
         other = ~own[0]
         assert np.all(np.asarray(beliefs.mean)[..., other] == 0)
         d = np.sqrt(cfg.agent.lambda0)
@@ -351,4 +356,4 @@ def test_float32_warning_names_the_horizon(caplog):
     with caplog.at_level(logging.WARNING, logger="carx_jax.montecarlo"):
         montecarlo.run(cfg)
     text = " ".join(r.getMessage() for r in caplog.records)
-    assert "float32" in text and "float64" in text and "README" in text and "10000 steps" in text
+    assert "float32" in text and "float64" in text and "docs/reliability.md" in text and "10000 steps" in text

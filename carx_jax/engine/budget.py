@@ -45,12 +45,9 @@ def per_episode_bytes(plant, groups, steps: int, dtype: str) -> tuple[int, int]:
         ctrl = g.controller
         y0 = jax.ShapeDtypeStruct((sig.n_outputs,), np.dtype(dtype))
         state = jax.eval_shape(ctrl.init, ctrl.params, y0)
-        key = jax.random.key(0) if ctrl.uses_key else None
-        _, _, info = jax.eval_shape(ctrl.step, ctrl.params, state, y0, key)
         record = 3 * sig.n_outputs + sig.n_inputs  # y, z, goal_nll; u
-        record_bytes = record * item + _nbytes(info)
-        summed = (2 * sig.n_outputs + sig.n_inputs + sum(int(np.prod(getattr(info, f).shape))
-                                                         for f in ctrl.summary_fields))
+        record_bytes = record * item + _nbytes(g.info)
+        summed = 2 * sig.n_outputs + sig.n_inputs + sum(int(np.prod(g.info[f].shape)) for f in ctrl.summary_fields)
         lane = (steps * record_bytes  # the scan's stacked records
                 + 2 * steps * summed * 8  # the masked per-step fields and their squares (float64)
                 + 3 * _nbytes(state) + (steps + 1) * sig.n_outputs * item)  # carried state, the lanes' noise

@@ -26,6 +26,7 @@ class Group(NamedTuple):
     controller: controllers.Controller  # the first condition's (its functions serve the group)
     params: Any  # merged params (a leading jobs axis for a vectorised sweep)
     stacked: tuple[bool, ...]  # per leaf of params: one row per condition (True) or shared (False)
+    info: dict  # the controller's info fields: name -> ShapeDtypeStruct of one step of one episode
 
     @property
     def size(self) -> int:
@@ -78,8 +79,20 @@ def make_groups(cfgs: list[ExperimentConfig]) -> list[Group]:
 
         params = merged(0) if len(cfgs) == 1 else jax.tree.map(lambda *xs: jnp.stack(xs), *[merged(j)
                                                                                            for j in range(len(cfgs))])
-        groups.append(Group(tuple(names), built[0][names[0]], params, tuple(not s for s in shared)))
+        ctrl = built[0][names[0]]
+        groups.append(Group(tuple(names), ctrl, params, tuple(not s for s in shared), info_shapes(ctrl, cfgs[0])))
     return groups
+
+
+def info_shapes(ctrl: controllers.Controller, cfg: ExperimentConfig) -> dict:
+    """The shapes of one step's ``info`` fields (traced abstractly: nothing runs)."""
+    y0 = jax.ShapeDtypeStruct((cfg.signals.n_outputs,), np.dtype(cfg.dtype))
+    state = jax.eval_shape(ctrl.init, ctrl.params, y0)
+    key = jax.random.key(0) if ctrl.uses_key else None
+    _, _, info = jax.eval_shape(ctrl.step, ctrl.params, state, y0, key)
+    if not hasattr(info, "_asdict"):
+        raise TypeError(f"the {ctrl.name} controller's step must return its info as a NamedTuple, got {type(info)}")
+    return info._asdict()
 
 
 def per_lane(params: Any, stacked: tuple[bool, ...], episodes: int) -> Any:
