@@ -1,0 +1,161 @@
+"""Conditions as presets: any number, any controller, the same noise, the reference paired against the rest."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+import carx_jax
+from carx_jax import ConfigError, episode, experiment, load_config, montecarlo
+from carx_jax.engine import groups as engine_groups
+from carx_jax.plants import msd
+
+STEPS = 20
+FOUR = ["episodes=24", f"steps={STEPS}", "mc.chunk_size=16", "mc.keep_trajectories=24", "mc.progress=off",
+        "output.figures=false"]
+
+
+@pytest.fixture(scope="module")
+def four():
+    cfg = load_config([*FOUR, "conditions=[coupled,uncoupled,zero,constant]"])
+    return cfg, montecarlo.run(cfg)
+
+
+@pytest.fixture(scope="module")
+def two():
+    cfg = load_config(FOUR)
+    return cfg, montecarlo.run(cfg)
+
+
+def test_presets_resolve_to_controllers_and_settings():
+    cfg = load_config(["conditions=[coupled,uncoupled,zero,constant]"])
+    assert cfg.condition_names == ("coupled", "uncoupled", "zero", "constant")
+    assert [c.controller for c in cfg.conditions] == ["arx_efe", "arx_efe", "zero", "constant"]
+    assert cfg.settings("uncoupled") == dataclasses.replace(cfg.agent, coupled=False)
+    assert cfg.settings("coupled").eta == cfg.agent.eta  # the agent section reaches every ARX-EFE condition
+    assert load_config(["agent.eta=0.5"]).settings("uncoupled").eta == 0.5
+    assert cfg.settings("constant").u == (0.0, 1.0)
+    assert cfg.reference == "coupled" and load_config(["stats.reference=uncoupled"]).reference == "uncoupled"
+
+
+def test_the_coupled_and_uncoupled_agents_share_one_program_and_the_others_get_their_own(four):
+    cfg, _ = four
+    groups = engine_groups.make_groups([cfg])
+    assert [g.names for g in groups] == [("coupled", "uncoupled"), ("zero",), ("constant",)]
+    # the feature mask is the only per-condition leaf of the ARX-EFE group
+    (arx, *_) = groups
+    stacked = [leaf.shape for leaf, s in zip(__import__("jax").tree.leaves(arx.params), arx.stacked) if s]
+    assert stacked == [(2, 2, 6)]
+
+
+def test_every_condition_sees_the_same_noise(four):
+    cfg, res = four
+    noise = np.asarray(episode.episode_noise(cfg.seed, np.arange(cfg.episodes), STEPS, 2))
+    sd = np.sqrt(cfg.plant.obs_noise_var)
+    for name, r in res.items():
+        # the first reading is taken from the resting initial state: it is the noise alone
+        np.testing.assert_array_equal(r.kept.y[:, 0], 0.0 + sd * noise[:, 0], err_msg=name)
+    zero = res["zero"].kept
+    np.testing.assert_array_equal(zero.u, 0.0)
+    np.testing.assert_array_equal(zero.z, 0.0)  # never pushed: the plant stays at rest
+    np.testing.assert_array_equal(zero.y, sd * noise[:, :STEPS])  # every reading is the episode's noise
+
+
+def test_the_constant_control_drives_the_plant_as_the_plant_alone_would(four):
+    cfg, res = four
+    r = res["constant"].kept
+    np.testing.assert_array_equal(r.u, np.broadcast_to([0.0, 1.0], r.u.shape))
+    step = msd.discretize(msd.make_params(cfg.plant, np.float64), integrator="verlet", substeps=cfg.plant.substeps)
+    state, u = np.zeros(4), np.array([0.0, 1.0])
+    for k in range(STEPS):
+        state = np.asarray(step.phi) @ state + np.asarray(step.gamma) @ u
+        np.testing.assert_allclose(r.z[:, k], np.broadcast_to(state[:2], (cfg.episodes, 2)), rtol=1e-12, atol=1e-14)
+
+
+def test_arx_conditions_give_the_same_bits_beside_other_conditions_and_in_any_order(four, two):
+    _, res4 = four
+    _, res2 = two
+    cfg = load_config([*FOUR, "conditions=[zero,uncoupled,coupled]"])
+    res3 = montecarlo.run(cfg)
+    for name in ("coupled", "uncoupled"):
+        for other in (res4, res3):
+            for k, v in res2[name].summaries.items():
+                np.testing.assert_array_equal(other[name].summaries[k], v, err_msg=f"{name} {k}")
+            for f, d in res2[name].per_step.items():
+                for k in ("s1", "s2", "n"):
+                    np.testing.assert_array_equal(other[name].per_step[f][k], d[k])
+            for f, v in res2[name].kept.items():
+                np.testing.assert_array_equal(other[name].kept[f], v)
+
+
+def test_control_effort_is_the_mean_square_control(four):
+    _, res = four
+    for name, r in res.items():
+        u = np.asarray(r.kept.u, np.float64)
+        np.testing.assert_allclose(r.summaries["control_effort"], (u * u).mean(axis=1), rtol=1e-13, err_msg=name)
+    np.testing.assert_array_equal(res["zero"].summaries["control_effort"], 0.0)
+    np.testing.assert_array_equal(res["constant"].summaries["control_effort"], np.broadcast_to([0.0, 1.0], (24, 2)))
+
+
+def test_summary_has_each_conditions_own_metrics_and_pairs_the_reference_with_every_other(four):
+    cfg, res = four
+    summary = experiment.summarize(cfg, res)
+    data = json.loads(summary.dumps())
+    assert data["condition_order"] == ["coupled", "uncoupled", "zero", "constant"]
+    assert [(p["first"], p["second"]) for p in data["paired"]] == [
+        ("coupled", "uncoupled"), ("coupled", "zero"), ("coupled", "constant")]
+    assert data["conditions"]["zero"]["controller"] == "zero"
+    for name, has_model in (("coupled", True), ("zero", False), ("constant", False)):
+        row = data["conditions"][name]["agents"][0]
+        assert ("mean_surprise" in row) is has_model, name  # absent, not null, not NaN
+        assert ("surprise" in data["conditions"][name]["per_step"]) is has_model
+        assert row["control_effort"]["n"] == 24
+    by_second = {p["second"]: p for p in data["paired"]}
+    assert "mean_surprise" in by_second["uncoupled"]["agents"][0]
+    assert "mean_surprise" not in by_second["zero"]["agents"][0]
+    assert by_second["zero"]["agents"][0]["mean_goal_nll"]["n"] == 24
+    # the paired difference is the per-episode difference of the two conditions' metrics
+    d = res["zero"].summaries["mean_goal_nll"][:, 1] - res["coupled"].summaries["mean_goal_nll"][:, 1]
+    assert by_second["zero"]["agents"][1]["mean_goal_nll"]["diff"]["mean"] == pytest.approx(d.mean(), rel=1e-12)
+    other = experiment.summarize(dataclasses.replace(cfg, stats=dataclasses.replace(cfg.stats, reference="zero")), res)
+    assert [(p.first, p.second) for p in other.paired] == [("zero", "coupled"), ("zero", "uncoupled"),
+                                                            ("zero", "constant")]
+
+
+def test_a_condition_from_a_file_or_inline_needs_no_python(tmp_path):
+    preset = tmp_path / "push_half.yaml"
+    preset.write_text("controller: constant\nsettings:\n  u: [0.5]\n")
+    cfg = load_config(["steps=5", f"conditions=[coupled,{preset}]"])
+    assert cfg.condition_names == ("coupled", "push_half") and cfg.settings("push_half").u == (0.5,)
+    inline = carx_jax.ExperimentConfig(conditions=("zero", {"name": "gentle", "controller": "constant",
+                                                            "settings": {"u": [0.1, 0.2]}}))
+    assert inline.condition("gentle").settings == {"u": [0.1, 0.2]}
+    qcr = carx_jax.ExperimentConfig(conditions=({"name": "no_info", "controller": "arx_efe",
+                                                 "settings": {"efe_terms": {"info_gain": False}}},))
+    assert qcr.settings("no_info").efe_terms == carx_jax.EFETerms(info_gain=False)
+    assert qcr.settings("no_info").eta == qcr.agent.eta  # nested settings merge over the agent section
+
+
+@pytest.mark.parametrize("overrides,field,allowed", [
+    (["conditions=[coupled,mixed]"], "conditions[1]", "must be one of constant, coupled, uncoupled, zero"),
+    (["conditions=[zero,zero]"], "conditions", "must not repeat a condition"),
+    (["conditions=[]"], "conditions", "must name at least one condition"),
+    (["stats.reference=zero"], "stats.reference", "must be one of the conditions: coupled, uncoupled"),
+    (["conditions=[constant]", "plant.mass=[1.0,1.0,1.0]", "plant.damping=[0.1,0.1,0.1]",
+      "plant.stiffness=[1.0,1.0,1.0]", "plant.init_position=[0.0,0.0,0.0]", "plant.init_velocity=[0.0,0.0,0.0]",
+      "agent.goal_mean=[1.0,2.0,3.0]", "agent.goal_var=[1.0,1.0,1.0]"],
+     "condition constant.u", "must have one entry per plant input (3"),
+    (["conditions=[{name:big,controller:constant,settings:{u:[0.0,2.0]}}]"], "condition big.u[1]",
+     "must lie within the limits of force 2, [-1.0, 1.0]"),
+    (["conditions=[{name:x,controller:pid}]"], "controller (condition x)", "must be one of arx_efe, zero, constant"),
+    (["conditions=[{name:x,controller:arx_efe,settings:{eta:-1.0}}]"], "agent.eta (condition x)", "must be >= 0"),
+    (["conditions=[{name:x,controller:arx_efe,settings:{colour:1}}]"], "agent.colour (condition x)", "unknown key"),
+    (["conditions=[{name:x,control:zero}]"], "conditions[0].control", "unknown key; allowed keys in a condition"),
+])
+def test_bad_conditions_fail_in_one_line_naming_what_is_allowed(overrides, field, allowed):
+    with pytest.raises(ConfigError) as info:
+        load_config(overrides)
+    assert info.value.field == field, str(info.value)
+    assert allowed in info.value.allowed, str(info.value)
+    assert "\n" not in str(info.value)

@@ -1,0 +1,84 @@
+"""Numbers recorded before the redesign of the engine's contracts stay, to the bit.
+
+``tests/data/summary_before_redesign.json`` is the summary.json that the engine of
+version 0.2.0 (commit 1576c6b) wrote for
+``carx-jax episodes=300 steps=40 mc.chunk_size=128 output.figures=false``. The same
+experiment must give the same numbers now: every mean, standard error, CI and
+count of every metric and per-step curve, the settled shares, the medians and the
+paired mean differences, bit for bit. The p-values and the Wilson intervals are now
+scipy.stats' (the same formulas, computed in another order), so they are held to a
+few units in the last place instead.
+"""
+
+import json
+import math
+import pathlib
+
+import pytest
+
+from carx_jax import experiment, load_config, montecarlo
+
+BEFORE = pathlib.Path(__file__).parent / "data" / "summary_before_redesign.json"
+ARGS = ["episodes=300", "steps=40", "mc.chunk_size=128", "output.figures=false"]
+ULPS = 8  # Wilson bounds: scipy's arrangement of the same closed form (measured: within 4.5 ulp)
+P_RTOL = 1e-11  # sign-test and Wilcoxon p: scipy's exact tail sums and normal tail (measured: 1.6e-12)
+
+
+@pytest.fixture(scope="module")
+def pair():
+    cfg = load_config(ARGS)
+    return json.loads(BEFORE.read_text()), experiment.summarize(cfg, montecarlo.run(cfg)).to_json()
+
+
+def _close_ulps(a, b, ulps=ULPS):
+    if a is None or b is None:
+        return a is b
+    return abs(a - b) <= ulps * math.ulp(max(abs(a), abs(b), 1e-300))
+
+
+def _same_share(old, new):
+    assert new["share"] == old["share"] and new["n"] == old["n"]
+    assert all(_close_ulps(x, y) for x, y in zip(old["ci95"], new["ci95"])), (old, new)
+
+
+def test_config_is_the_recorded_one(pair):
+    old, new = pair
+    for key in ("seed", "episodes", "steps", "dtype", "agent", "plant", "stats"):
+        got = {k: v for k, v in new["config"][key].items() if k not in ("process_noise_var", "reference")} \
+            if isinstance(new["config"][key], dict) else new["config"][key]
+        assert got == old["config"][key], key
+    assert new["config"]["plant"]["process_noise_var"] == 0.0
+
+
+def test_every_condition_statistic_is_bit_identical(pair):
+    old, new = pair
+    assert list(new["conditions"]) == list(old["conditions"])
+    for name, cond in old["conditions"].items():
+        now = new["conditions"][name]
+        assert (now["episodes"], now["diverged"]) == (cond["episodes"], cond["diverged"])
+        for a_old, a_new in zip(cond["agents"], now["agents"], strict=True):
+            for metric, stat in a_old.items():
+                if metric == "settled":
+                    _same_share(stat, a_new[metric])
+                else:
+                    assert a_new[metric] == stat, (name, a_old["agent"], metric)
+            assert set(a_new) - set(a_old) == {"control_effort"}  # the one metric added
+        assert now["per_step"] == cond["per_step"], name
+
+
+def test_paired_statistics_are_the_recorded_ones(pair):
+    old, new = pair
+    (now,) = new["paired"]
+    was = old["paired"]
+    assert (now["first"], now["second"], now["episodes"]) == (was["first"], was["second"], was["episodes"])
+    for a_old, a_new in zip(was["agents"], now["agents"], strict=True):
+        for metric, stat in a_old.items():
+            if metric == "agent":
+                continue
+            got = a_new[metric]
+            assert got["diff"] == stat["diff"] and got["n"] == stat["n"], metric
+            assert got["share_first_better"] == stat["share_first_better"]
+            assert all(_close_ulps(x, y) for x, y in zip(stat["share_first_better_ci95"],
+                                                          got["share_first_better_ci95"]))
+            for p in ("sign_test_p", "wilcoxon_p"):
+                assert got[p] == pytest.approx(stat[p], rel=P_RTOL, abs=0.0), (metric, p)
