@@ -48,6 +48,7 @@ _preflight_jobs: dict[tuple[str, ...], list] = {}
 def _task(dcfg: DictConfig) -> None:
     from hydra.types import RunMode
 
+    experiment.prepare_process()  # a job a launcher started elsewhere counts its own cores
     hc = HydraConfig.get()
     if hc.mode == RunMode.MULTIRUN:
         _sweep_job(dcfg, hc)

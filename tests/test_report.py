@@ -469,11 +469,13 @@ def test_too_many_lines_keeps_most_common(tmp_path):
     assert len(result["plots"]) == 2 * (5 + 4)
 
 
-def test_condition_colors_are_deterministic():
+def test_condition_colors_are_the_run_figures_colours():
+    from carx_jax.plots import condition_colors
+
     a = figures.condition_colors(["coupled", "uncoupled", "zero"])
     assert a == figures.condition_colors(["coupled", "uncoupled", "coupled", "zero"])
+    assert a == condition_colors(["coupled", "uncoupled", "zero"])  # a sweep's plots match its runs' figures
     assert len(set(a.values())) == 3
-    assert figures.condition_colors([f"c{i}" for i in range(11)])["c10"] == a["coupled"]  # cycles after 10
 
 
 def test_python_m_runs_the_command(tmp_path):

@@ -12,6 +12,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from carx_jax.agent import belief, efe, memory
 from carx_jax.agent.belief import NormalGamma
@@ -43,8 +44,9 @@ class AgentParams(NamedTuple):
 
 
 def make_params(settings, dtype) -> AgentParams:
-    """Traced params from an :class:`carx_jax.controllers.arx_efe.AgentConfig`."""
-    arr = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
+    """Traced params from an :class:`carx_jax.controllers.arx_efe.AgentConfig` (host NumPy arrays:
+    building them runs nothing on a device)."""
+    arr = lambda v: np.asarray(v, dtype=dtype)  # noqa: E731
     return AgentParams(
         alpha0=arr(settings.alpha0),
         beta0=arr(settings.beta0),

@@ -70,8 +70,11 @@ def register(name: str, settings: type, factory: Callable[[Any, Context], Contro
 
 
 def _load_builtins() -> None:
+    from carx_jax.plugins import load_plugins
+
     for module in BUILTIN:
         importlib.import_module(module)
+    load_plugins()
 
 
 def names() -> tuple[str, ...]:

@@ -164,10 +164,10 @@ def build(settings: AgentConfig, ctx: controllers.Context) -> controllers.Contro
     mspec = spec.memory
     dtype = jnp.dtype(ctx.dtype)
     table = [belief.student_t_log_norm(settings.alpha0 + 0.5 * k) for k in range(ctx.steps)]
-    params = Params(
+    params = Params(  # host arrays: building a controller (and checking a config) runs nothing on a device
         agent=agent.make_params(settings, dtype),
-        log_norm=jnp.asarray(np.asarray(table), dtype=dtype),
-        features=jnp.asarray(feature_mask(settings, n)),
+        log_norm=np.asarray(table, dtype=dtype),
+        features=feature_mask(settings, n),
     )
 
     def init(params: Params, y0: Array) -> State:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 
-import jax.numpy as jnp
+import numpy as np
 
 from carx_jax import checks, controllers
 
@@ -43,7 +43,7 @@ def build(settings: ConstantConfig, ctx: controllers.Context) -> controllers.Con
     def step(params, state, y, key=None):
         return state, params, controllers.NoInfo()
 
-    params = jnp.asarray(u, dtype=jnp.dtype(ctx.dtype))
+    params = np.asarray(u, dtype=np.dtype(ctx.dtype))
     return controllers.Controller(name=NAME, init=init, step=step, params=params, layout=(sig.n_inputs, ctx.dtype))
 
 

@@ -55,6 +55,11 @@ def _same(leaves: list) -> bool:
     return all(np.asarray(x).dtype == first.dtype and np.array_equal(np.asarray(x), first) for x in leaves[1:])
 
 
+def layout_keys(cfg: ExperimentConfig) -> list[tuple]:
+    """What decides each condition's compiled code, in order (host-side: nothing is traced)."""
+    return [(name, c.name, c.layout, c.summary_fields, c.uses_key) for name, c in build_controllers(cfg).items()]
+
+
 def make_groups(cfgs: list[ExperimentConfig]) -> list[Group]:
     """The program groups of a run (``cfgs``: one config, or the jobs of a vectorised sweep,
     which share conditions and layouts; then the params get a leading jobs axis)."""
@@ -72,13 +77,13 @@ def make_groups(cfgs: list[ExperimentConfig]) -> list[Group]:
                   for k in range(n_leaves)]
 
         def merged(job: int):
-            leaves = [jnp.asarray(flat[job][0][k]) if shared[k] else jnp.stack([jnp.asarray(flat[job][c][k])
-                                                                                for c in range(len(names))])
+            leaves = [np.asarray(flat[job][0][k]) if shared[k] else np.stack([np.asarray(flat[job][c][k])
+                                                                              for c in range(len(names))])
                       for k in range(n_leaves)]
             return jax.tree.unflatten(treedef, leaves)
 
-        params = merged(0) if len(cfgs) == 1 else jax.tree.map(lambda *xs: jnp.stack(xs), *[merged(j)
-                                                                                           for j in range(len(cfgs))])
+        params = merged(0) if len(cfgs) == 1 else jax.tree.map(lambda *xs: np.stack(xs), *[merged(j)
+                                                                                         for j in range(len(cfgs))])
         ctrl = built[0][names[0]]
         groups.append(Group(tuple(names), ctrl, params, tuple(not s for s in shared), info_shapes(ctrl, cfgs[0])))
     return groups

@@ -19,7 +19,7 @@ from carx_jax import plants
 from carx_jax.config import ExperimentConfig, check
 from carx_jax.engine import budget, program
 from carx_jax.engine import tally as tl
-from carx_jax.engine.groups import Group, make_groups
+from carx_jax.engine.groups import Group, layout_keys, make_groups
 from carx_jax.engine.process import local_devices
 from carx_jax.episode import Goal
 
@@ -103,12 +103,11 @@ def vectorizable(cfgs: list[ExperimentConfig]) -> None:
     from carx_jax.engine.runfolder import diff_keys, fingerprint
 
     first = cfgs[0]
-    plant0 = plants.build(first.plant, first.dtype).static
-    groups0 = [g.key for g in make_groups([first])]
+    plant0, layout0 = first.plant.static(), layout_keys(first)
     run0 = (first.seed, first.episodes, first.steps, first.dtype, first.condition_names, first.mc.chunk_size,
             first.mc.keep_trajectories)
     for i, cfg in enumerate(cfgs[1:], start=1):
-        same = (plants.build(cfg.plant, cfg.dtype).static == plant0 and [g.key for g in make_groups([cfg])] == groups0
+        same = (cfg.plant.static() == plant0 and layout_keys(cfg) == layout0
                 and (cfg.seed, cfg.episodes, cfg.steps, cfg.dtype, cfg.condition_names, cfg.mc.chunk_size,
                      cfg.mc.keep_trajectories) == run0)
         if not same:

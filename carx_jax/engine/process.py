@@ -10,20 +10,41 @@ import jax
 log = logging.getLogger("carx_jax.montecarlo")
 
 
+_FLAG = "--xla_force_host_platform_device_count"
+_OURS = "CARX_JAX_HOST_DEVICES"  # set beside our flag: a child may recount for its own cores
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity: a SLURM job's allocation, a cpuset)."""
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return max(os.cpu_count() or 1, 1)
+
+
 def split_host_devices(environ=None) -> None:
-    """One XLA host device per CPU core, unless ``XLA_FLAGS`` already sets a count.
+    """One XLA host device per usable CPU core, unless ``XLA_FLAGS`` already sets a count.
 
     The Monte Carlo engine shards each chunk's episodes over all local devices
     (``mc.shard``); on a CPU this splits the work over the cores explicitly, which
     measured faster on 2 cores than XLA's own threading alone. Results do not
-    depend on the device count, to the bit (tested). Must run before JAX starts its
-    backend; set ``XLA_FLAGS=--xla_force_host_platform_device_count=1`` to opt out.
+    depend on the device count, to the bit (tested). A count this function set is
+    recounted in a child process (a sweep job that a scheduler started elsewhere
+    inherits the submitting machine's environment); a count the user set is kept.
+    Must run before JAX starts its backend; set
+    ``XLA_FLAGS=--xla_force_host_platform_device_count=1`` to opt out.
     """
     environ = os.environ if environ is None else environ
     flags = environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags:
-        count = max(os.cpu_count() or 1, 1)
-        environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
+    count = usable_cores()
+    if _FLAG not in flags:
+        environ["XLA_FLAGS"] = f"{flags} {_FLAG}={count}".strip()
+    elif environ.get(_OURS) and f"{_FLAG}={environ[_OURS]}" in flags:
+        flags = flags.replace(f"{_FLAG}={environ[_OURS]}", f"{_FLAG}={count}")
+        environ["XLA_FLAGS"] = flags
+    else:
+        return
+    environ[_OURS] = str(count)
 
 
 def enable_compile_cache(setting: str) -> str | None:

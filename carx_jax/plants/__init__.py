@@ -1,6 +1,7 @@
 """Plants: one self-contained module each, found by name in a registry.
 
-A plant module holds its config dataclass (schema, defaults and checks), its
+A plant module holds its config dataclass (schema, defaults and checks, and the
+methods ``signals()`` and ``static()``, which need no arrays), its
 traced params, its dynamics and its signals, and registers itself with
 :func:`register`. Nothing outside the module names its fields. The contract
 (:class:`Plant`, built by the module's factory from its config):
@@ -89,8 +90,11 @@ def register(name: str, config: type, build: Callable[[Any, Any], Plant], preset
 
 
 def _load_builtins() -> None:
+    from carx_jax.plugins import load_plugins
+
     for module in BUILTIN:
         importlib.import_module(module)
+    load_plugins()
 
 
 def names() -> tuple[str, ...]:

@@ -95,6 +95,10 @@ class MSDConfig:
         """Simulated time of one agent step (dt * substeps)."""
         return self.dt * self.substeps
 
+    def static(self) -> tuple:
+        """Everything about this plant that decides the compiled code."""
+        return (NAME, self.integrator, self.substeps, self.n_masses, self.process_noise_var > 0)
+
     def signals(self) -> plants.Signals:
         n = self.n_masses
         return plants.Signals(
@@ -331,7 +335,7 @@ def build(cfg: MSDConfig, dtype) -> plants.Plant:
         init=init,
         step=step_fn,
         observe=observe,
-        static=(NAME, solver.name, substeps, cfg.n_masses, noisy),
+        static=cfg.static(),
     )
 
 
