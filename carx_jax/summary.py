@@ -28,182 +28,16 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import pathlib
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-import numpy as np
+from carx_jax.estimates import (Curve, MeanCI, PairedStat, ShareCI, SummaryError, as_list, count, json_number,
+                                mapping, number, pair)
 
 #: Bump when the layout changes in a way old readers cannot take.
 FORMAT = 2
-
-
-class SummaryError(ValueError):
-    """A summary (summary.json) does not have the documented layout; the message says where."""
-
-
-# --------------------------------------------------------------------------- checks
-
-
-def _number(x: Any, where: str, *, optional: bool = True) -> float | None:
-    if x is None and optional:
-        return None
-    if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
-        raise SummaryError(f"{where} must be a finite number{' or null' if optional else ''}, got {x!r:.60}")
-    return float(x)
-
-
-def _count(x: Any, where: str) -> int:
-    if isinstance(x, bool) or not isinstance(x, int) or x < 0:
-        raise SummaryError(f"{where} must be a non-negative integer, got {x!r:.60}")
-    return int(x)
-
-
-def _mapping(x: Any, where: str) -> Mapping[str, Any]:
-    if not isinstance(x, Mapping):
-        raise SummaryError(f"{where} must be a mapping, got {type(x).__name__}")
-    return x
-
-
-def _list(x: Any, where: str) -> list:
-    if not isinstance(x, (list, tuple)):
-        raise SummaryError(f"{where} must be a list, got {type(x).__name__}")
-    return list(x)
-
-
-def _pair(x: Any, where: str) -> tuple[float | None, float | None]:
-    items = _list(x, where)
-    if len(items) != 2:
-        raise SummaryError(f"{where} must be [lo, hi], got {x!r:.60}")
-    return _number(items[0], f"{where}[0]"), _number(items[1], f"{where}[1]")
-
-
-def _json_number(x: float | None) -> float | None:
-    return None if x is None else float(x)
-
-
-# --------------------------------------------------------------------------- statistics
-
-
-@dataclasses.dataclass(frozen=True)
-class MeanCI:
-    """A mean over episodes with its normal-theory 95% CI (``se``/``ci95`` None for n < 2)."""
-
-    mean: float | None
-    se: float | None
-    ci95: tuple[float | None, float | None]
-    n: int
-
-    def to_json(self) -> dict[str, Any]:
-        return {"mean": _json_number(self.mean), "se": _json_number(self.se),
-                "ci95": [_json_number(v) for v in self.ci95], "n": self.n}
-
-    @classmethod
-    def from_json(cls, d: Any, where: str = "mean") -> MeanCI:
-        d = _mapping(d, where)
-        return cls(_number(d.get("mean"), f"{where}.mean"), _number(d.get("se"), f"{where}.se"),
-                   _pair(d.get("ci95", [None, None]), f"{where}.ci95"), _count(d.get("n"), f"{where}.n"))
-
-
-@dataclasses.dataclass(frozen=True)
-class ShareCI:
-    """A share of episodes with its Wilson 95% CI (``share`` None when n = 0)."""
-
-    share: float | None
-    ci95: tuple[float | None, float | None]
-    n: int
-
-    def to_json(self) -> dict[str, Any]:
-        return {"share": _json_number(self.share), "ci95": [_json_number(v) for v in self.ci95], "n": self.n}
-
-    @classmethod
-    def from_json(cls, d: Any, where: str = "share") -> ShareCI:
-        d = _mapping(d, where)
-        return cls(_number(d.get("share"), f"{where}.share"), _pair(d.get("ci95", [None, None]), f"{where}.ci95"),
-                   _count(d.get("n"), f"{where}.n"))
-
-
-@dataclasses.dataclass(frozen=True)
-class PairedStat:
-    """One metric compared on the same episodes: ``diff = second - first`` (lower is better,
-    so diff > 0 means the first condition did better in that episode)."""
-
-    diff: MeanCI
-    share_first_better: float | None
-    share_first_better_ci95: tuple[float | None, float | None]
-    sign_test_p: float | None
-    wilcoxon_p: float | None
-    n: int
-
-    def to_json(self) -> dict[str, Any]:
-        return {"diff": self.diff.to_json(), "share_first_better": _json_number(self.share_first_better),
-                "share_first_better_ci95": [_json_number(v) for v in self.share_first_better_ci95],
-                "sign_test_p": _json_number(self.sign_test_p), "wilcoxon_p": _json_number(self.wilcoxon_p),
-                "n": self.n}
-
-    @classmethod
-    def from_json(cls, d: Any, where: str = "paired") -> PairedStat:
-        d = _mapping(d, where)
-        return cls(MeanCI.from_json(d.get("diff"), f"{where}.diff"),
-                   _number(d.get("share_first_better"), f"{where}.share_first_better"),
-                   _pair(d.get("share_first_better_ci95", [None, None]), f"{where}.share_first_better_ci95"),
-                   _number(d.get("sign_test_p"), f"{where}.sign_test_p"),
-                   _number(d.get("wilcoxon_p"), f"{where}.wilcoxon_p"), _count(d.get("n"), f"{where}.n"))
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class Curve:
-    """A per-step mean with its 95% band, each (steps, width) float64, NaN where undefined."""
-
-    mean: np.ndarray
-    ci95_lo: np.ndarray
-    ci95_hi: np.ndarray
-
-    def __eq__(self, other: object) -> bool:
-        if not isinstance(other, Curve):
-            return NotImplemented
-        return all(np.array_equal(getattr(self, k), getattr(other, k), equal_nan=True) for k in _CURVE_KEYS)
-
-    @property
-    def steps(self) -> int:
-        return int(self.mean.shape[0])
-
-    @property
-    def width(self) -> int:
-        return int(self.mean.shape[1])
-
-    def to_json(self) -> dict[str, list]:
-        return {k: _nested_or_none(getattr(self, k)) for k in _CURVE_KEYS}
-
-    @classmethod
-    def from_json(cls, d: Any, where: str = "curve") -> Curve:
-        d = _mapping(d, where)
-        arrays = [_curve_array(d.get(k), f"{where}.{k}") for k in _CURVE_KEYS]
-        shapes = {a.shape for a in arrays}
-        if len(shapes) != 1:
-            raise SummaryError(f"{where}: mean, ci95_lo and ci95_hi differ in shape ({sorted(shapes)})")
-        return cls(*arrays)
-
-
-_CURVE_KEYS = ("mean", "ci95_lo", "ci95_hi")
-
-
-def _nested_or_none(a: np.ndarray) -> list:
-    return [[None if not math.isfinite(v) else float(v) for v in row] for row in np.asarray(a).tolist()]
-
-
-def _curve_array(x: Any, where: str) -> np.ndarray:
-    rows = _list(x, where)
-    widths = {len(r) for r in rows if isinstance(r, (list, tuple))}
-    if any(not isinstance(r, (list, tuple)) for r in rows) or len(widths) > 1:
-        raise SummaryError(f"{where} must be a (steps, width) nested list of numbers or null")
-    out = np.full((len(rows), widths.pop() if widths else 0), np.nan)
-    for k, row in enumerate(rows):
-        for j, v in enumerate(row):
-            out[k, j] = np.nan if v is None else _number(v, f"{where}[{k}][{j}]", optional=False)
-    return out
 
 
 # --------------------------------------------------------------------------- rows
@@ -222,17 +56,17 @@ class AgentSummary:
         out: dict[str, Any] = {"agent": self.agent, **{k: v.to_json() for k, v in self.metrics.items()}}
         if self.settled is not None:
             out["settled"] = self.settled.to_json()
-            out["settle_step_median"] = _json_number(self.settle_step_median)
+            out["settle_step_median"] = json_number(self.settle_step_median)
         return out
 
     @classmethod
     def from_json(cls, d: Any, where: str = "agent") -> AgentSummary:
-        d = _mapping(d, where)
+        d = mapping(d, where)
         metrics = {k: MeanCI.from_json(v, f"{where}.{k}") for k, v in d.items()
                    if k not in ("agent", "settled", "settle_step_median")}
         settled = ShareCI.from_json(d["settled"], f"{where}.settled") if "settled" in d else None
-        return cls(_count(d.get("agent"), f"{where}.agent"), metrics, settled,
-                   _number(d.get("settle_step_median"), f"{where}.settle_step_median"))
+        return cls(count(d.get("agent"), f"{where}.agent"), metrics, settled,
+                   number(d.get("settle_step_median"), f"{where}.settle_step_median"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -245,8 +79,8 @@ class PairedAgent:
 
     @classmethod
     def from_json(cls, d: Any, where: str = "agent") -> PairedAgent:
-        d = _mapping(d, where)
-        return cls(_count(d.get("agent"), f"{where}.agent"),
+        d = mapping(d, where)
+        return cls(count(d.get("agent"), f"{where}.agent"),
                    {k: PairedStat.from_json(v, f"{where}.{k}") for k, v in d.items() if k != "agent"})
 
 
@@ -265,12 +99,12 @@ class PairedSummary:
 
     @classmethod
     def from_json(cls, d: Any, where: str = "paired") -> PairedSummary:
-        d = _mapping(d, where)
+        d = mapping(d, where)
         names = [d.get("first"), d.get("second")]
         if not all(isinstance(n, str) and n for n in names):
             raise SummaryError(f"{where}: first and second must name conditions, got {names!r}")
-        agents = _list(d.get("agents"), f"{where}.agents")
-        return cls(names[0], names[1], _count(d.get("episodes"), f"{where}.episodes"),
+        agents = as_list(d.get("agents"), f"{where}.agents")
+        return cls(names[0], names[1], count(d.get("episodes"), f"{where}.episodes"),
                    tuple(PairedAgent.from_json(a, f"{where}.agents[{i}]") for i, a in enumerate(agents)))
 
 
@@ -299,16 +133,16 @@ class ConditionSummary:
 
     @classmethod
     def from_json(cls, d: Any, where: str = "condition") -> ConditionSummary:
-        d = _mapping(d, where)
+        d = mapping(d, where)
         controller = d.get("controller", "arx_efe")  # format 1 files had only the ARX-EFE agents
         if not isinstance(controller, str):
             raise SummaryError(f"{where}.controller must be a string, got {controller!r:.60}")
-        episodes, diverged = _count(d.get("episodes"), f"{where}.episodes"), _count(d.get("diverged"),
+        episodes, diverged = count(d.get("episodes"), f"{where}.episodes"), count(d.get("diverged"),
                                                                                    f"{where}.diverged")
         if diverged > episodes:
             raise SummaryError(f"{where}: diverged ({diverged}) exceeds episodes ({episodes})")
-        agents = _list(d.get("agents"), f"{where}.agents")
-        per_step = _mapping(d.get("per_step", {}), f"{where}.per_step")
+        agents = as_list(d.get("agents"), f"{where}.agents")
+        per_step = mapping(d.get("per_step", {}), f"{where}.per_step")
         return cls(controller, episodes, diverged,
                    tuple(AgentSummary.from_json(a, f"{where}.agents[{i}]") for i, a in enumerate(agents)),
                    {str(k): Curve.from_json(v, f"{where}.per_step.{k}") for k, v in per_step.items()})
@@ -352,22 +186,22 @@ class Task:
 
     @classmethod
     def from_json(cls, d: Any, where: str = "task") -> Task:
-        d = _mapping(d, where)
+        d = mapping(d, where)
 
         def names(key):
-            items = _list(d.get(key), f"{where}.{key}")
+            items = as_list(d.get(key), f"{where}.{key}")
             if not all(isinstance(x, str) for x in items):
                 raise SummaryError(f"{where}.{key} must be a list of names")
             return tuple(items)
 
         def numbers(key):
-            return tuple(_number(v, f"{where}.{key}[{i}]", optional=False)
-                         for i, v in enumerate(_list(d.get(key), f"{where}.{key}")))
+            return tuple(number(v, f"{where}.{key}[{i}]", optional=False)
+                         for i, v in enumerate(as_list(d.get(key), f"{where}.{key}")))
 
-        drives = tuple(None if v is None else _count(v, f"{where}.drives[{i}]")
-                       for i, v in enumerate(_list(d.get("drives"), f"{where}.drives")))
+        drives = tuple(None if v is None else count(v, f"{where}.drives[{i}]")
+                       for i, v in enumerate(as_list(d.get("drives"), f"{where}.drives")))
         return cls(names("outputs"), names("inputs"), drives, numbers("u_min"), numbers("u_max"),
-                   _number(d.get("step_seconds"), f"{where}.step_seconds", optional=False),
+                   number(d.get("step_seconds"), f"{where}.step_seconds", optional=False),
                    numbers("goal_mean"), numbers("goal_var"))
 
     @classmethod
@@ -423,22 +257,24 @@ class Summary:
 
     @classmethod
     def from_json(cls, d: Any) -> Summary:
-        d = _mapping(d, "summary")
-        conditions = _mapping(d.get("conditions"), "summary.conditions")
+        d = mapping(d, "summary")
+        conditions = mapping(d.get("conditions"), "summary.conditions")
         if not conditions:
             raise SummaryError("summary.conditions is empty")
         order = d.get("condition_order", list(conditions))
-        if sorted(map(str, _list(order, "summary.condition_order"))) != sorted(map(str, conditions)):
+        if sorted(map(str, as_list(order, "summary.condition_order"))) != sorted(map(str, conditions)):
             raise SummaryError(f"summary.condition_order {order!r} does not list the conditions {list(conditions)}")
         parsed = {str(k): ConditionSummary.from_json(conditions[k], f"summary.conditions.{k}") for k in order}
         paired = d.get("paired", [])
         if isinstance(paired, Mapping):  # format 1: one pair as a mapping
             paired = [paired]
         pairs = tuple(PairedSummary.from_json(p, f"summary.paired[{i}]")
-                      for i, p in enumerate(_list(paired, "summary.paired")))
+                      for i, p in enumerate(as_list(paired, "summary.paired")))
         reference = d.get("reference", pairs[0].first if pairs else None)
+        if reference is not None and not isinstance(reference, str):
+            raise SummaryError(f"summary.reference must name a condition or be null, got {reference!r:.60}")
         task = None if d.get("task") is None else Task.from_json(d["task"], "summary.task")
-        return cls(dict(_mapping(d.get("config", {}), "summary.config")), parsed, reference, pairs, task)
+        return cls(dict(mapping(d.get("config", {}), "summary.config")), parsed, reference, pairs, task)
 
     def dumps(self) -> str:
         """The JSON text summary.json holds (sorted keys, NaN refused, a trailing newline)."""
