@@ -7,7 +7,7 @@ steps, 120 substeps, both conditions on common noise):
   first (compiling) call timed apart from a second, warm call;
 * a cold process: ``python -c`` that imports, compiles and runs 10 000 episodes
   per condition, timed from outside (the target: under 5 s on 2 cores);
-* the plain NumPy loop of ``tests/oracle.py`` on a few episodes, and the ratio;
+* the plain per-episode NumPy loop of :mod:`carx_jax.numpy_loop` on a few episodes, and the ratio;
 * float32 against float64: speed and the largest change in the summary statistics;
 * cost against the number of steps; the peak resident memory.
 
@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.util
 import json
 import os
 import pathlib
@@ -31,8 +30,10 @@ import jax
 import numpy as np
 
 import carx_jax
-from carx_jax import io, montecarlo, stats
+from carx_jax import io, montecarlo, numpy_loop, stats
 from carx_jax.config import ExperimentConfig
+from carx_jax.engine.process import split_host_devices
+from carx_jax.engine.program import clear_compiled
 
 
 def _cfg(episodes: int, steps: int = 90, dtype: str = "float64", chunk: int | None = None) -> ExperimentConfig:
@@ -50,7 +51,7 @@ def time_engine(episodes: int, steps: int = 90, dtype: str = "float64") -> dict:
     """First (compiling) and second (warm) call of the engine, both conditions."""
     cfg = _cfg(episodes, steps, dtype)
     # a first call compiles: forget what earlier measurements of the same shapes compiled
-    montecarlo.clear_compiled()
+    clear_compiled()
     jax.clear_caches()
     t0 = time.perf_counter()
     montecarlo.run(cfg)
@@ -75,14 +76,15 @@ def cold_process(episodes: int = 10000, cache: str = "off") -> dict:
     """A fresh Python process: import, compile, run both conditions (timed from outside)."""
     code = (
         "import dataclasses, carx_jax; from carx_jax import montecarlo as mc\n"
-        f"mc.enable_compile_cache({cache!r})\n"
+        "from carx_jax.engine.process import enable_compile_cache\n"
+        f"enable_compile_cache({cache!r})\n"
         f"cfg = carx_jax.ExperimentConfig(episodes={episodes})\n"
         "cfg = dataclasses.replace(cfg, mc=dataclasses.replace(cfg.mc, progress='off', keep_trajectories=0),"
         " output=dataclasses.replace(cfg.output, figures=False))\n"
         "mc.run(cfg)\n"
     )
     env = {k: v for k, v in os.environ.items() if not k.startswith("XLA_")}
-    montecarlo.split_host_devices(env)  # as the carx-jax command does
+    split_host_devices(env)  # as the carx-jax command does
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-c", code], check=True, env=env)
     return {"episodes_per_condition": episodes, "compile_cache": cache, "wall_s": time.perf_counter() - t0}
@@ -107,40 +109,27 @@ def memory_run(episodes: int) -> dict:
     }
 
 
-def _oracle():
-    path = pathlib.Path(__file__).resolve().parents[1] / "tests" / "oracle.py"
-    if not path.exists():
-        return None
-    spec = importlib.util.spec_from_file_location("carx_oracle", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def time_numpy_loop(episodes: int = 3) -> dict | None:
-    """The plain per-episode NumPy loop (tests/oracle.py) on a few episodes per condition."""
-    oracle = _oracle()
-    if oracle is None:
-        return None
+def time_numpy_loop(episodes: int = 3) -> dict:
+    """The plain per-episode NumPy loop (:mod:`carx_jax.numpy_loop`) on a few episodes per condition."""
     cfg = ExperimentConfig(episodes=episodes)
     noise = np.asarray(carx_jax.episode_noise(cfg.seed, np.arange(episodes), cfg.steps, cfg.n_agents))
     t0 = time.perf_counter()
-    for condition in cfg.conditions:
-        kwargs = oracle.kwargs_from_config(cfg.with_condition(condition))
+    for condition in cfg.condition_names:
+        one = cfg.with_condition(condition)
         for e in range(episodes):
-            oracle.oracle_episode(noise[e], **kwargs)
+            numpy_loop.episode(noise[e], one)
     seconds = time.perf_counter() - t0
     total = episodes * len(cfg.conditions)
     return {"episodes": total, "seconds": seconds, "episodes_per_s": total / seconds}
 
 
 def _summary_means(results) -> dict[str, float]:
-    body = stats.summarize({c: (r.summaries, r.per_step) for c, r in results.items()})
+    summary = stats.summarize({c: (r.summaries, r.per_step) for c, r in results.items()})
     out = {}
-    for c, cond in body["conditions"].items():
-        for a in cond["agents"]:
+    for c, cond in summary.conditions.items():
+        for a in cond.agents:
             for key in ("mean_surprise", "mean_goal_nll", "final_error", "final_control"):
-                out[f"{c}/agent{a['agent']}/{key}"] = a[key]["mean"]
+                out[f"{c}/agent{a.agent}/{key}"] = a.metrics[key].mean
     return out
 
 
@@ -246,7 +235,7 @@ def main(argv=None) -> int:
     parser.add_argument("--only-drift", action="store_true",
                         help="only the float32 drift over 90, 1000 and 10000 steps (writes drift.json)")
     args = parser.parse_args(argv)
-    montecarlo.split_host_devices()  # as the carx-jax command does (before JAX starts its backend)
+    split_host_devices()  # as the carx-jax command does (before JAX starts its backend)
     if args.only_drift:
         out = pathlib.Path(args.out)
         io.write_json(out / "drift.json", json.loads(json.dumps({"horizons": horizon_drift()})))

@@ -104,16 +104,17 @@ def batched_functions(plant: plants.Plant, controller: controllers.Controller, c
 
 
 def scan_steps(fns: EpisodeFunctions, pp, constants, cp, goal: Goal, carry: Carry, noise: Array, w, keys,
-               tally: Callable | None = None, acc: Any = None):
+               tally: Callable | None = None, acc: Any = None, extra: Callable | None = None):
     """Run the steps of (a batch of) episodes: ``noise`` (steps, ...) holds the noise of
     readings 2..T+1, ``w`` and ``keys`` the per-step disturbances and keys (or None).
-    With ``tally``, ``acc = tally(acc, step)`` is carried along (per-episode totals).
-    Returns ``(carry, acc, steps)`` with the Step fields stacked over time first."""
+    With ``tally``, ``acc = tally(acc, step)`` is carried along (per-episode totals); with
+    ``extra``, ``extra(step)`` is recorded beside each step. Returns ``(carry, acc, steps)``
+    with the Step fields (and ``(Step, extra)`` with ``extra``) stacked over time first."""
 
     def body(c, xs):
         episode, a = c
         episode, out = fns.step(pp, constants, cp, goal, episode, *xs)
-        return (episode, a if tally is None else tally(a, out)), out
+        return (episode, a if tally is None else tally(a, out)), out if extra is None else (out, extra(out))
 
     (carry, acc), steps = jax.lax.scan(body, (carry, acc), (noise, w, keys))
     return carry, acc, steps

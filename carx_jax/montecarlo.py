@@ -110,9 +110,10 @@ def run_in_session(cfgs: list[ExperimentConfig], run_dirs: list, *, vectorize: b
     for index in range(first, n_chunks):
         lo, hi = index * size, min((index + 1) * size, cfg.episodes)
         outs, kept_here = pending, lo < plan.keep
-        # the kept trajectories cross to the host only when the chunk holds kept episodes
-        host = jax.tree.map(np.asarray, [o._replace(kept=o.kept if kept_here else None, acc=None) for o in outs])
-        host = [h._replace(acc=o.acc) for h, o in zip(host, outs)]
+        # the trajectories cross to the host only when the chunk holds kept episodes, and only those
+        host = jax.tree.map(np.asarray, [o._replace(kept=None, acc=None) for o in outs])
+        host = [h._replace(acc=o.acc, kept=_kept_lanes(o.kept, plan, g.size) if kept_here else None)
+                for h, o, g in zip(host, outs, plan.groups)]
         if index == first:
             compile_seconds = time.perf_counter() - t0  # the first call compiles (or loads the cache)
             progress.start_rate()
@@ -127,6 +128,13 @@ def run_in_session(cfgs: list[ExperimentConfig], run_dirs: list, *, vectorize: b
     log.info("%d chunks run in %.2f s (first call, with compilation: %.2f s)", n_chunks - first, seconds,
              compile_seconds)
     return [j.results(seconds, compile_seconds) for j in jobs]
+
+
+def _kept_lanes(steps, plan, n_cond: int):
+    """The first lanes' trajectories of a chunk (the episodes it keeps), on the host (the lanes
+    axis follows time, and the sweep axis when vectorised)."""
+    lanes = plan.keep_lanes * n_cond
+    return jax.tree.map(lambda f: np.asarray(f)[:, :, :lanes] if plan.jobs else np.asarray(f)[:, :lanes], steps)
 
 
 __all__ = ["ConditionResult", "Fields", "Progress", "RunFolderError", "fingerprint", "run", "run_in_session",

@@ -42,9 +42,7 @@ def per_episode_bytes(plant, groups, steps: int, dtype: str) -> tuple[int, int]:
     device = (steps + 1) * sig.n_outputs * (8 + item) + steps * sig.disturbances * (8 + item)  # the noise
     host = 0
     for g in groups:
-        ctrl = g.controller
-        y0 = jax.ShapeDtypeStruct((sig.n_outputs,), np.dtype(dtype))
-        state = jax.eval_shape(ctrl.init, ctrl.params, y0)
+        ctrl, state = g.controller, g.state
         record = 3 * sig.n_outputs + sig.n_inputs  # y, z, goal_nll; u
         record_bytes = record * item + _nbytes(g.info)
         summed = 2 * sig.n_outputs + sig.n_inputs + sum(int(np.prod(g.info[f].shape)) for f in ctrl.summary_fields)

@@ -68,8 +68,10 @@ class Job:
                 self.parts[c].append({key: v for key, v in own.items() if not key.startswith(("kept/", "acc/"))})
                 self.kept[c].append({key[5:]: v for key, v in own.items() if key.startswith("kept/")})
                 self.finite[c] = int(own["acc/n"])
-            self.acc[k] = {f: (np.stack([data[f"{c}/acc/s1/{f}"] for c in g.names]),
-                               np.stack([data[f"{c}/acc/s2/{f}"] for c in g.names])) for f in self.acc[k]}
+            widths = self.plan.widths(g)
+            self.acc[k] = tl.acc_join({f: (np.stack([data[f"{c}/acc/s1/{f}"] for c in g.names], axis=1),
+                                           np.stack([data[f"{c}/acc/s2/{f}"] for c in g.names], axis=1))
+                                       for f in widths}, widths)
 
     def add(self, index: int, lo: int, hi: int, outs: list[ChunkOutput], kept_here: bool) -> None:
         """Take chunk ``index`` (episodes [lo, hi)) from each group's lanes, lane e * C + c."""
@@ -77,7 +79,7 @@ class Job:
         n, cfg = hi - lo, self.cfg
         for k, (g, out) in enumerate(zip(self.plan.groups, outs)):
             self.acc[k] = out.acc
-            host_acc = jax.tree.map(np.asarray, out.acc) if self.run_dir is not None else None
+            host_acc = tl.acc_fields(np.asarray(out.acc), self.plan.widths(g)) if self.run_dir is not None else None
             for c, name in enumerate(g.names):
                 own = lambda a, c=c, C=g.size: np.asarray(a)[c::C][:n]  # noqa: E731
                 summ = tl.episode_summaries(tl.Tally(*jax.tree.map(own, tuple(out.tally))), own(out.final_z),
@@ -96,7 +98,7 @@ class Job:
                 if host_acc is not None:
                     record[f"{name}/acc/n"] = np.asarray(self.finite[name])
                     for f, (s1, s2) in host_acc.items():
-                        record[f"{name}/acc/s1/{f}"], record[f"{name}/acc/s2/{f}"] = s1[c], s2[c]
+                        record[f"{name}/acc/s1/{f}"], record[f"{name}/acc/s2/{f}"] = s1[:, c], s2[:, c]
         if self.run_dir is not None:
             io.write_npz(runfolder.chunk_path(self.run_dir, index), record)
 
@@ -104,14 +106,14 @@ class Job:
         out = {}
         steps = self.cfg.steps
         for k, g in enumerate(self.plan.groups):
-            acc = jax.tree.map(np.asarray, self.acc[k])
+            acc = tl.acc_fields(np.asarray(self.acc[k]), self.plan.widths(g))
             empty = self.plan.empty_kept(g)
             for c, name in enumerate(g.names):
                 summaries = {key: np.concatenate([p[key] for p in self.parts[name]]) for key in self.parts[name][0]}
                 parts = [p for p in self.kept[name] if p]
                 kept = Fields({f: np.concatenate([p[f] for p in parts]) if parts else empty[f] for f in empty})
                 n = np.full((steps,), self.finite[name], np.int64)
-                per_step = {f: {"s1": s1[c], "s2": s2[c], "n": n} for f, (s1, s2) in acc.items()}
+                per_step = {f: {"s1": s1[:, c], "s2": s2[:, c], "n": n} for f, (s1, s2) in acc.items()}
                 out[name] = ConditionResult(g.controller.name, summaries, per_step, kept, seconds, compile_seconds)
                 log.info("%s: %d episodes, %d diverged", name, self.cfg.episodes, int((~summaries["finite"]).sum()))
         return {c: out[c] for c in self.cfg.condition_names}

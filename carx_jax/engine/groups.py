@@ -27,6 +27,7 @@ class Group(NamedTuple):
     params: Any  # merged params (a leading jobs axis for a vectorised sweep)
     stacked: tuple[bool, ...]  # per leaf of params: one row per condition (True) or shared (False)
     info: dict  # the controller's info fields: name -> ShapeDtypeStruct of one step of one episode
+    state: Any  # the controller state's shapes, one episode
 
     @property
     def size(self) -> int:
@@ -85,19 +86,32 @@ def make_groups(cfgs: list[ExperimentConfig]) -> list[Group]:
         params = merged(0) if len(cfgs) == 1 else jax.tree.map(lambda *xs: np.stack(xs), *[merged(j)
                                                                                          for j in range(len(cfgs))])
         ctrl = built[0][names[0]]
-        groups.append(Group(tuple(names), ctrl, params, tuple(not s for s in shared), info_shapes(ctrl, cfgs[0])))
+        state, info = step_shapes(ctrl, cfgs[0])
+        groups.append(Group(tuple(names), ctrl, params, tuple(not s for s in shared), info, state))
     return groups
 
 
+_SHAPES: dict = {}
+
+
+def step_shapes(ctrl: controllers.Controller, cfg: ExperimentConfig) -> tuple[Any, dict]:
+    """(state, info) shapes of one episode's controller (traced abstractly once per layout: nothing runs)."""
+    params = jax.tree.map(lambda a: jax.ShapeDtypeStruct(np.shape(a), np.asarray(a).dtype), ctrl.params)
+    key = (ctrl.name, ctrl.layout, cfg.signals.n_outputs, cfg.dtype, ctrl.uses_key, str(params))
+    if key not in _SHAPES:
+        y0 = jax.ShapeDtypeStruct((cfg.signals.n_outputs,), np.dtype(cfg.dtype))
+        state = jax.eval_shape(ctrl.init, params, y0)
+        rng = jax.random.key(0) if ctrl.uses_key else None
+        _, _, info = jax.eval_shape(ctrl.step, params, state, y0, rng)
+        if not hasattr(info, "_asdict"):
+            raise TypeError(f"the {ctrl.name} controller's step must return its info as a NamedTuple, got {type(info)}")
+        _SHAPES[key] = (state, info._asdict())
+    return _SHAPES[key]
+
+
 def info_shapes(ctrl: controllers.Controller, cfg: ExperimentConfig) -> dict:
-    """The shapes of one step's ``info`` fields (traced abstractly: nothing runs)."""
-    y0 = jax.ShapeDtypeStruct((cfg.signals.n_outputs,), np.dtype(cfg.dtype))
-    state = jax.eval_shape(ctrl.init, ctrl.params, y0)
-    key = jax.random.key(0) if ctrl.uses_key else None
-    _, _, info = jax.eval_shape(ctrl.step, ctrl.params, state, y0, key)
-    if not hasattr(info, "_asdict"):
-        raise TypeError(f"the {ctrl.name} controller's step must return its info as a NamedTuple, got {type(info)}")
-    return info._asdict()
+    """The shapes of one step's ``info`` fields."""
+    return step_shapes(ctrl, cfg)[1]
 
 
 def per_lane(params: Any, stacked: tuple[bool, ...], episodes: int) -> Any:

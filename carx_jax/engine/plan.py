@@ -60,8 +60,8 @@ class Plan(NamedTuple):
                 out[f] = int(np.prod(g.info[f].shape))
         return out
 
-    def empty_acc(self, g: Group) -> dict:
-        """Per-step sums before any episode: field -> (s1, s2) zeros (conditions, steps, width)."""
+    def empty_acc(self, g: Group) -> np.ndarray:
+        """Per-step sums before any episode: (steps, conditions, K) zeros."""
         return tl.acc_start(g.size, self.cfg.steps, self.widths(g))
 
     def empty_kept(self, g: Group) -> dict:
@@ -121,12 +121,8 @@ def vectorizable(cfgs: list[ExperimentConfig]) -> None:
 
 def device_acc(plan: Plan, per_job: list[list[dict]]) -> list[dict]:
     """The groups' per-step sums as device inputs: ``per_job[j][g]`` stacked over jobs when vectorised."""
-    out = []
-    for k in range(len(plan.groups)):
-        accs = [job[k] for job in per_job]
-        out.append(jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *accs) if plan.jobs
-                   else jax.tree.map(jnp.asarray, accs[0]))
-    return out
+    return [jnp.stack([jnp.asarray(job[k]) for job in per_job]) if plan.jobs else jnp.asarray(per_job[0][k])
+            for k in range(len(plan.groups))]
 
 
 def compile_plan(plan: Plan, acc: list[dict]) -> program.Programs:

@@ -44,8 +44,8 @@ class ChunkOutput(NamedTuple):
     tally: tl.Tally  # (lanes, ...)
     final_z: Any  # (lanes, outputs) true outputs after the last step
     final_u: Any  # (lanes, inputs) the last controls
-    acc: dict  # field -> (s1, s2) (conditions, steps, width): the run's per-step sums after this chunk
-    kept: Step  # (steps, kept lanes, ...): the first lanes' trajectories
+    acc: Any  # (steps, conditions, K): the run's per-step sums and sums of squares after this chunk
+    kept: Step  # (steps, lanes, ...): every lane's trajectories, left on the device unless episodes are kept
 
 
 class Programs(NamedTuple):
@@ -64,9 +64,10 @@ def _noise_fn(steps: int, n_out: int, n_w: int, keys: bool, dtype):
     return noise
 
 
-def _run_fn(plant: plants.Plant, group: Group, steps: int, keep: int):
+def _run_fn(plant: plants.Plant, group: Group, steps: int, keep: int, mesh=None):
     fns = batched_functions(plant, group.controller, group.axes)
     fields = tl.step_fields(group.controller.summary_fields)
+    sig = plant.signals
     summary = group.controller.summary_fields
     n_cond = group.size
     tally_step = jax.vmap(lambda t, out, g, tol: tl.tally_step(t, out, g, tol, summary), in_axes=(0, 0, None, None))
@@ -77,16 +78,15 @@ def _run_fn(plant: plants.Plant, group: Group, steps: int, keep: int):
         obs, w, keys = lanes(noise.obs), lanes(noise.w), lanes(noise.keys)
         cp = per_lane(cp, group.stacked, episodes)
         carry = fns.start(pp, cp, obs[0])
-        shapes = jax.eval_shape(lambda c: fns.step(pp, constants, cp, goal, c, obs[1], None if w is None else w[0],
-                                                   None if keys is None else keys[0])[1], carry)
-        start = tl.tally_start(shapes, summary)
-        _, tallies, out = scan_steps(fns, pp, constants, cp, goal, carry, obs[1:], w, keys,
-                                     lambda t, o: tally_step(t, o, goal.mean, settle_tol), start)
-        episode = jnp.arange(episodes * n_cond) // n_cond
+        lanes_n = episodes * n_cond
+        start = tl.tally_start(lanes_n, sig.n_outputs, sig.n_inputs, group.info, summary, obs.dtype)
+        _, tallies, (out, records) = scan_steps(fns, pp, constants, cp, goal, carry, obs[1:], w, keys,
+                                                lambda t, o: tally_step(t, o, goal.mean, settle_tol), start,
+                                                extra=lambda o: tl.record(o, fields))
+        episode = jnp.arange(lanes_n) // n_cond
         valid = (episode < n_real) & tallies.finite
-        acc = tl.fold_steps(acc, {k: f(out) for k, f in fields.items()}, valid, n_cond)
-        kept = jax.tree.map(lambda f: f[:, : keep * n_cond], out)
-        return ChunkOutput(tallies, out.z[-1], out.u[-1], acc, kept)
+        acc = tl.fold_steps(acc, records, valid, n_cond, mesh=mesh)
+        return ChunkOutput(tallies, out.z[-1], out.u[-1], acc, out)
 
     return run
 
@@ -97,18 +97,18 @@ def program_functions(plant: plants.Plant, groups: list[Group], steps: int, dtyp
     sig = plant.signals
     uses_key = any(g.controller.uses_key for g in groups)
     prepare = plant.prepare
-    runs = [_run_fn(plant, g, steps, keep) for g in groups]
+    mesh = jax.sharding.Mesh(np.asarray(jax.local_devices()[:n_devices]), ("episodes",)) if n_devices > 1 else None
+    shard = lambda *axes: jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(*axes))  # noqa: E731
+    runs = [_run_fn(plant, g, steps, keep, mesh=mesh) for g in groups]
     noise = _noise_fn(steps, sig.n_outputs, sig.disturbances, uses_key, dtype)
     if jobs:
         prepare = jax.vmap(prepare)
         runs = [jax.vmap(r, in_axes=(0, 0, 0, 0, None, 0, 0, None)) for r in runs]
     if n_devices == 1:
         return Programs(jax.jit(prepare), jax.jit(noise), tuple(jax.jit(r) for r in runs))
-    mesh = jax.sharding.Mesh(np.asarray(jax.local_devices()[:n_devices]), ("episodes",))
-    shard = lambda *axes: jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(*axes))  # noqa: E731
     lead = [None] * (1 if jobs else 0)
     lane = shard(*lead, "episodes")
-    out = ChunkOutput(tally=lane, final_z=lane, final_u=lane, acc=shard(), kept=shard())
+    out = ChunkOutput(tally=lane, final_z=lane, final_u=lane, acc=shard(), kept=shard(*lead, None, "episodes"))
     return Programs(
         prepare=jax.jit(prepare, out_shardings=shard()),  # replicated
         noise=jax.jit(noise, out_shardings=shard(None, "episodes")),

@@ -42,13 +42,12 @@ class Tally(NamedTuple):
     finite: Array  # () bool: every value recorded so far is finite
 
 
-def tally_start(step_shapes: Step, summary_fields: tuple[str, ...]) -> Tally:
-    """The totals before the first step; ``step_shapes`` is a Step (arrays or shape structs)
-    shaped like one step of a batch, (lanes, width) per field."""
-    names = {"goal_nll": step_shapes.goal_nll, "effort": step_shapes.u}
-    names.update({f: getattr(step_shapes.info, f) for f in summary_fields})
-    return Tally(sums={k: jnp.zeros(v.shape, v.dtype) for k, v in names.items()},
-                 inside=jnp.zeros(step_shapes.y.shape, jnp.int32), finite=jnp.ones(step_shapes.y.shape[:-1], bool))
+def tally_start(lanes: int, n_out: int, n_in: int, info: dict, summary_fields: tuple[str, ...], dtype) -> Tally:
+    """The totals before the first step of ``lanes`` episodes (``info``: the controller's info
+    fields' shapes for one step of one episode)."""
+    sums = {"goal_nll": jnp.zeros((lanes, n_out), dtype), "effort": jnp.zeros((lanes, n_in), dtype)}
+    sums.update({f: jnp.zeros((lanes,) + tuple(info[f].shape), info[f].dtype) for f in summary_fields})
+    return Tally(sums=sums, inside=jnp.zeros((lanes, n_out), jnp.int32), finite=jnp.ones((lanes,), bool))
 
 
 def tally_step(tally: Tally, out: Step, goal_mean: Array, settle_tol: Array, summary_fields: tuple[str, ...]) -> Tally:
@@ -64,43 +63,100 @@ def tally_step(tally: Tally, out: Step, goal_mean: Array, settle_tol: Array, sum
     )
 
 
-def fold_steps(acc: dict, fields: dict, valid: Array, n_cond: int, lanes_sharding=None) -> dict:
-    """Add a chunk's per-step fields to ``acc``, episode after episode, on the device.
+#: Episodes added per iteration of the fold's loop (an unrolled sequential chain: fewer, longer iterations).
+FOLD_BLOCK = 20
+
+
+def record_widths(fields: dict[str, int]) -> list[tuple[str, int, int]]:
+    """Where each per-step field sits in a record: (name, start of its values, width); its squares
+    follow all the values, at the same offsets plus ``sum(widths)``."""
+    out, lo = [], 0
+    for name, w in fields.items():
+        out.append((name, lo, w))
+        lo += w
+    return out
+
+
+def record(step: Step, fields: dict) -> Array:
+    """One step's per-step fields and their squares, float64, side by side: (lanes, 2 * sum(widths)).
+
+    Formed in the time scan beside each step: a multiply fused into a running addition
+    would round once, as a fused multiply-add, where the sequential sum of squares
+    rounds twice; formed here, the square is stored and only ever added afterwards."""
+    values = [f(step).astype(jnp.float64) for f in fields.values()]
+    return jnp.concatenate(values + [jnp.square(v) for v in values], axis=-1)
+
+
+def _fold_local(total: Array, buf: Array, valid: Array, n_cond: int, block: int) -> Array:
+    """``total`` (steps, C, K) plus the lanes of ``buf`` (steps, lanes, K), episode after episode."""
+    steps, lanes, k = buf.shape
+    episodes = lanes // n_cond
+
+    def add(first, count: int, t: Array) -> Array:
+        lo = first * n_cond
+        v = jax.lax.dynamic_slice(valid, (lo,), (count * n_cond,))
+        part = jax.lax.dynamic_slice(buf, (0, lo, 0), (steps, count * n_cond, k))
+        for b in range(count):
+            sl = slice(b * n_cond, (b + 1) * n_cond)
+            t = t + jnp.where(v[None, sl, None], part[:, sl], 0.0)
+        return t
+
+    whole, rest = divmod(episodes, block)
+    if whole:
+        total = jax.lax.fori_loop(0, whole, lambda i, t: add(i * block, block, t), total)
+    if rest:
+        total = add(jnp.asarray(whole * block), rest, total)
+    return total
+
+
+def fold_steps(total: Array, buf: Array, valid: Array, n_cond: int, block: int = FOLD_BLOCK, mesh=None) -> Array:
+    """Add a chunk's per-step records to the run's per-step sums, episode after episode, on the device.
 
     Args:
-      acc: field -> (s1, s2), each (conditions, steps, width) float64: the sums so far.
-      fields: field -> (steps, lanes, width): lane e * C + c is episode e under condition c.
+      total: (steps, conditions, K) float64: the sums and sums of squares so far (:func:`record`).
+      buf: (steps, lanes, K): the chunk's records; lane e * C + c is episode e under condition c.
       valid: (lanes,) bool: the lane is a real (not padding) episode that stayed finite.
       n_cond: C, the conditions of the group.
+      mesh: the device mesh when the lanes are sharded over devices (axis ``episodes``).
 
-    The squares are formed before the loop (a multiply fused into the running
-    addition would round once, as a fused multiply-add, where the sequential sum of
-    squares rounds twice).
+    A loop adds ``block`` episodes per iteration, one after the other (XLA keeps the
+    order of a chain of additions), then the remaining ones. Invalid lanes add exact
+    zeros, which change no sum. With the lanes sharded, the devices take turns, in
+    lane order: device d adds its own lanes to the sums device d - 1 passed on, and
+    no record leaves its device.
     """
-    lanes = valid.shape[0]
-    episodes = lanes // n_cond
-    masked = {}
-    for name, x in fields.items():
-        m = jnp.where(valid[None, :, None], x.astype(jnp.float64), 0.0)
-        if lanes_sharding is not None:
-            m = jax.lax.with_sharding_constraint(m, lanes_sharding)
-        masked[name] = (m, m * m)
+    if mesh is None:
+        return _fold_local(total, buf, valid, n_cond, block)
+    from jax.sharding import PartitionSpec as P
 
-    def body(e, acc):
-        out = {}
-        for name, (s1, s2) in acc.items():
-            m, sq = masked[name]
-            size = (m.shape[0], n_cond, m.shape[2])
-            part = lambda a: jnp.moveaxis(jax.lax.dynamic_slice(a, (0, e * n_cond, 0), size), 1, 0)  # noqa: E731
-            out[name] = (s1 + part(m), s2 + part(sq))
-        return out
+    def local(total, buf, valid):
+        me = jax.lax.axis_index("episodes")
 
-    return jax.lax.fori_loop(0, episodes, body, acc)
+        def turn(d, total):  # device d adds its lanes; the sums go on to all (the others add exact zeros)
+            mine = jax.lax.cond(me == d, lambda t: _fold_local(t, buf, valid, n_cond, block), lambda t: t, total)
+            return jax.lax.psum(jnp.where(me == d, mine, 0.0), "episodes")
+
+        return jax.lax.fori_loop(0, mesh.shape["episodes"], turn, total)
+
+    return jax.shard_map(local, mesh=mesh, in_specs=(P(), P(None, "episodes", None), P("episodes")), out_specs=P(),
+                         check_vma=False)(total, buf, valid)
 
 
-def acc_start(n_cond: int, steps: int, widths: dict[str, int]) -> dict:
-    """Empty per-step sums: field -> (s1, s2) zeros (conditions, steps, width), float64."""
-    return {f: (np.zeros((n_cond, steps, w)), np.zeros((n_cond, steps, w))) for f, w in widths.items()}
+def acc_start(n_cond: int, steps: int, widths: dict[str, int]) -> np.ndarray:
+    """Empty per-step sums: (steps, conditions, K) zeros, float64 (the layout of :func:`record`)."""
+    return np.zeros((steps, n_cond, 2 * sum(widths.values())))
+
+
+def acc_fields(total: np.ndarray, widths: dict[str, int]) -> dict:
+    """The per-step sums by field: name -> (s1, s2), each (steps, conditions, width)."""
+    half = sum(widths.values())
+    return {name: (total[..., lo:lo + w], total[..., half + lo:half + lo + w])
+            for name, lo, w in record_widths(widths)}
+
+
+def acc_join(per_field: dict, widths: dict[str, int]) -> np.ndarray:
+    """The inverse of :func:`acc_fields` (a saved chunk's sums back into one array)."""
+    return np.concatenate([per_field[f][0] for f in widths] + [per_field[f][1] for f in widths], axis=-1)
 
 
 def episode_summaries(tally: Tally, final_z, final_u, steps: int, goal_mean, drives, summary_fields) -> dict:
@@ -138,5 +194,6 @@ def episode_summaries(tally: Tally, final_z, final_u, steps: int, goal_mean, dri
     return out
 
 
-__all__ = ["BASE_STEP_FIELDS", "Tally", "acc_start", "episode_summaries", "fold_steps", "step_fields", "tally_start",
+__all__ = ["BASE_STEP_FIELDS", "Tally", "acc_start", "acc_fields", "acc_join", "episode_summaries", "fold_steps", "record", "record_widths", "step_fields",
+           "tally_start",
            "tally_step"]
