@@ -278,6 +278,8 @@ def _preflight(argv: list[str]) -> str | None:
             busy = experiment.check_folder(folder, c)
             if busy:
                 return busy
+        if not cfg.mc.vectorize_sweep:
+            experiment.check_chunk(cfg)  # a chunk that cannot fit in memory, before Hydra makes a folder
         if run_dir is not None:
             try:  # Hydra would fail on it with its own message; the config is valid, so the folder is wanted
                 run_dir.mkdir(parents=True, exist_ok=True)

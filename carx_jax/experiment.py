@@ -64,6 +64,13 @@ def check_sweep(cfgs: list[ExperimentConfig]) -> None:
     montecarlo.vectorizable(cfgs)
 
 
+def check_chunk(cfg: ExperimentConfig) -> None:
+    """ValueError when a chunk of ``cfg`` cannot fit in the free memory (nothing is compiled)."""
+    from carx_jax.engine.plan import check_chunk as check
+
+    check(cfg)
+
+
 def environment_info() -> dict[str, Any]:
     """What is needed to repeat a run: versions, commit, device, precision."""
     import carx_jax
@@ -179,5 +186,5 @@ def _finish(cfg: ExperimentConfig, outdir: pathlib.Path, results, t0: float) -> 
     return summary
 
 
-__all__ = ["RunFolderError", "check_folder", "check_sweep", "compile_cache", "environment_info", "prepare_process",
+__all__ = ["RunFolderError", "check_chunk", "check_folder", "check_sweep", "compile_cache", "environment_info", "prepare_process",
            "run", "run_sweep", "summarize", "task_of", "write_outputs"]

@@ -31,10 +31,9 @@ from carx_jax.engine.runfolder import RunFolderError, fingerprint  # noqa: F401
 log = logging.getLogger(__name__)
 
 FLOAT32_WARNING = (
-    "dtype=float32: measured on the paper experiment (carx-jax-bench), float32 chooses other controls than "
-    "float64 in every episode, from step 4 on, and moves summary means by 0.24, 0.18 and 0.11 nats at 90, "
-    "1000 and 10000 steps, far outside their 95% CIs; no horizon makes it safe (docs/reliability.md): use "
-    "float64 for results"
+    "dtype=float32: on the paper experiment float32 chooses other controls than float64 in every episode and "
+    "moves summary means far outside their 95% CIs at 90, 1000 and 10000 steps (carx-jax-bench --only-drift; "
+    "the figures are in docs/reliability.md): use float64 for results"
 )
 
 

@@ -34,7 +34,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from carx_jax.estimates import (Curve, MeanCI, PairedStat, ShareCI, SummaryError, as_list, count, json_number,
-                                mapping, number, pair)
+                                mapping, number)
 
 #: Bump when the layout changes in a way old readers cannot take.
 FORMAT = 2

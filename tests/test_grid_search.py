@@ -9,7 +9,6 @@ from conftest import belief_from
 import pytest
 
 import carx_jax
-from carx_jax.agent import belief as ng
 from carx_jax.agent import efe
 
 

@@ -181,7 +181,7 @@ def build(settings: AgentConfig, ctx: controllers.Context) -> controllers.Contro
     def step(params: Params, state: State, y: Array, key=None) -> tuple[State, Array, Info]:
         zeros = jnp.zeros_like(y)
         x = regressors(params, state.mem)
-        beliefs, surprise = agent.update(state.beliefs, x, y, params.log_norm[state.k])
+        beliefs, surprise = agent.update(state.beliefs, x, y, jnp.asarray(params.log_norm)[state.k])
         yhist = memory.push(state.mem.yhist, y)
         x0 = regressors(params, memory.Memory(yhist, memory.push(state.mem.uhist, zeros)))
         u, act = agent.act(spec, params.agent, beliefs, x0)

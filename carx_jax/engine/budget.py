@@ -19,8 +19,10 @@ import numpy as np
 from carx_jax.episode import BATCH_MULTIPLE
 
 GIB = 2.0**30
-#: Share of the free memory a chunk may plan to use (XLA's temporaries, the Python process).
+#: Share of the free memory a chunk may plan to use (the Python process, fragmentation).
 USABLE = 0.7
+#: Headroom on the counted buffers for XLA's own temporaries (measured against its memory analysis in tests).
+HEADROOM = 1.25
 
 
 def chunk_sizes(chunk_size: int, episodes: int, n_devices: int) -> tuple[int, int]:
@@ -35,10 +37,10 @@ def _nbytes(tree) -> int:
     return sum(int(np.prod(a.shape)) * np.dtype(a.dtype).itemsize for a in jax.tree.leaves(tree))
 
 
-def per_episode_bytes(plant, groups, steps: int, dtype: str) -> tuple[int, int]:
-    """(device, host) bytes one episode of a chunk needs, all conditions together."""
+def per_episode_bytes(sig, groups, steps: int, dtype: str) -> tuple[int, int]:
+    """(device, host) bytes one episode of a chunk needs, all conditions together (``sig``: the
+    plant's signals)."""
     item = np.dtype(dtype).itemsize
-    sig = plant.signals
     device = (steps + 1) * sig.n_outputs * (8 + item) + steps * sig.disturbances * (8 + item)  # the noise
     host = 0
     for g in groups:
@@ -51,7 +53,7 @@ def per_episode_bytes(plant, groups, steps: int, dtype: str) -> tuple[int, int]:
                 + 3 * _nbytes(state) + (steps + 1) * sig.n_outputs * item)  # carried state, the lanes' noise
         device += g.size * lane
         host += g.size * (16 * sig.n_outputs + 8 * sig.n_inputs) * 8  # summaries and tallies
-    return device, host
+    return int(HEADROOM * device), host
 
 
 def available_bytes() -> tuple[float, float, str]:
@@ -83,24 +85,26 @@ def _host_available() -> float:
         return math.inf
 
 
-def check_fits(batch: int, jobs: int, plant, groups, steps: int, dtype: str, chunk_size: int,
-               available: tuple[float, float, str] | None = None) -> tuple[float, float]:
+def check_fits(batch: int, jobs: int, sig, groups, steps: int, dtype: str, chunk_size: int,
+               available: tuple[float, float, str] | None = None, n_devices: int = 1) -> tuple[float, float]:
     """The (device, host) bytes a chunk of ``batch`` episodes needs (x ``jobs`` sweep values);
     ValueError naming the estimate and the largest chunk that fits when it does not fit."""
-    dev_one, host_one = per_episode_bytes(plant, groups, steps, dtype)
+    dev_one, host_one = per_episode_bytes(sig, groups, steps, dtype)
     scale = max(jobs, 1)
     need_dev, need_host = batch * dev_one * scale, batch * host_one * scale
     free_dev, free_host, where = available if available is not None else available_bytes()
     limit_dev, limit_host = USABLE * free_dev, USABLE * free_host
     if need_dev > limit_dev or need_host > limit_host:
         per = max(dev_one * scale / max(limit_dev, 1.0), host_one * scale / max(limit_host, 1.0))
-        largest = int(1.0 / per) // BATCH_MULTIPLE * BATCH_MULTIPLE if per > 0 else 0
-        raise ValueError(
-            f"mc.chunk_size = {chunk_size}: a chunk of {batch} episodes{f' x {jobs} sweep values' if jobs else ''} "
-            f"needs about {need_dev / GIB:.3g} GiB on the device and {need_host / GIB:.3g} GiB on the host, more than "
-            f"{USABLE:.0%} of the {free_dev / GIB:.3g} GiB free ({where}); the largest chunk that fits is about "
-            f"{max(largest, 0)} episodes (mc.chunk_size={max(largest, BATCH_MULTIPLE)})"
-        )
+        mult = BATCH_MULTIPLE * n_devices
+        largest = int(1.0 / per) // mult * mult if per > 0 else 0
+        head = (f"mc.chunk_size = {chunk_size}: a chunk of {batch} episodes{f' x {jobs} sweep values' if jobs else ''} "
+                f"needs about {need_dev / GIB:.3g} GiB on the device and {need_host / GIB:.3g} GiB on the host, more "
+                f"than {USABLE:.0%} of the {free_dev / GIB:.3g} GiB free ({where})")
+        if largest < mult:
+            raise ValueError(f"{head}; not even the smallest chunk ({mult} episodes) fits: use fewer steps, "
+                             "conditions or sweep values, or a machine with more memory")
+        raise ValueError(f"{head}; the largest chunk that fits is about {largest} episodes (mc.chunk_size={largest})")
     return need_dev, need_host
 
 

@@ -100,9 +100,11 @@ def step_shapes(ctrl: controllers.Controller, cfg: ExperimentConfig) -> tuple[An
     key = (ctrl.name, ctrl.layout, cfg.signals.n_outputs, cfg.dtype, ctrl.uses_key, str(params))
     if key not in _SHAPES:
         y0 = jax.ShapeDtypeStruct((cfg.signals.n_outputs,), np.dtype(cfg.dtype))
-        state = jax.eval_shape(ctrl.init, params, y0)
-        rng = jax.random.key(0) if ctrl.uses_key else None
-        _, _, info = jax.eval_shape(ctrl.step, params, state, y0, rng)
+        rng = jax.ShapeDtypeStruct((), jax.random.key(0).dtype) if ctrl.uses_key else None
+        # abstract evaluation, shapes only: nothing is compiled, so JAX_LOG_COMPILES has nothing to say
+        with jax.log_compiles(False):
+            state = jax.eval_shape(ctrl.init, params, y0)
+            _, _, info = jax.eval_shape(ctrl.step, params, state, y0, rng)
         if not hasattr(info, "_asdict"):
             raise TypeError(f"the {ctrl.name} controller's step must return its info as a NamedTuple, got {type(info)}")
         _SHAPES[key] = (state, info._asdict())

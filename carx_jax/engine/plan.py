@@ -81,12 +81,12 @@ def make_plan(cfgs: list[ExperimentConfig], vectorize: bool) -> Plan:
         vectorizable(cfgs)
     cfg = cfgs[0]
     dtype = jnp.dtype(cfg.dtype)
-    plant = plants.build(cfg.plant, dtype)
     groups = make_groups(cfgs if vectorize else [cfg])
     n_dev = local_devices(cfg.mc.shard)
     jobs = len(cfgs) if vectorize else 0
     size, batch = budget.chunk_sizes(cfg.mc.chunk_size, cfg.episodes, n_dev)
-    budget.check_fits(batch, jobs, plant, groups, cfg.steps, cfg.dtype, cfg.mc.chunk_size)
+    budget.check_fits(batch, jobs, cfg.signals, groups, cfg.steps, cfg.dtype, cfg.mc.chunk_size, n_devices=n_dev)
+    plant = plants.build(cfg.plant, dtype)
 
     def stack(values):
         return jax.tree.map(lambda *xs: jnp.stack(xs), *values) if vectorize else values[0]
@@ -119,6 +119,14 @@ def vectorizable(cfgs: list[ExperimentConfig]) -> None:
             )
 
 
+def check_chunk(cfg: ExperimentConfig) -> None:
+    """ValueError when a chunk of ``cfg`` cannot fit in the free memory (nothing is compiled)."""
+    n_dev = local_devices(cfg.mc.shard)
+    _, batch = budget.chunk_sizes(cfg.mc.chunk_size, cfg.episodes, n_dev)
+    budget.check_fits(batch, 0, cfg.signals, make_groups([cfg]), cfg.steps, cfg.dtype, cfg.mc.chunk_size,
+                      n_devices=n_dev)
+
+
 def device_acc(plan: Plan, per_job: list[list[dict]]) -> list[dict]:
     """The groups' per-step sums as device inputs: ``per_job[j][g]`` stacked over jobs when vectorised."""
     return [jnp.stack([jnp.asarray(job[k]) for job in per_job]) if plan.jobs else jnp.asarray(per_job[0][k])
@@ -131,4 +139,4 @@ def compile_plan(plan: Plan, acc: list[dict]) -> program.Programs:
                                     plan.devices, plan.batch, (plan.plant_params, plan.goal, plan.tol, acc))
 
 
-__all__ = ["Plan", "compile_plan", "device_acc", "make_plan", "vectorizable"]
+__all__ = ["Plan", "check_chunk", "compile_plan", "device_acc", "make_plan", "vectorizable"]

@@ -1,0 +1,86 @@
+"""Chunks are never larger than the episodes they run, and a chunk that cannot fit is refused up front."""
+
+import dataclasses
+import os
+import resource
+import subprocess
+import sys
+
+import pytest
+
+import carx_jax
+from carx_jax.engine import budget, plan as engine_plan
+
+CFG = carx_jax.ExperimentConfig(episodes=20, steps=30)
+
+
+def with_mc(cfg, **kw):
+    return dataclasses.replace(cfg, mc=dataclasses.replace(cfg.mc, **kw))
+
+
+def test_a_chunk_is_capped_at_the_episodes_it_runs():
+    plan = engine_plan.make_plan([with_mc(CFG, chunk_size=200_000)], vectorize=False)
+    mult = 8 * plan.devices
+    assert plan.size == 20 and plan.n_chunks == 1
+    assert plan.batch == -(-20 // mult) * mult  # rounded up to the batch multiple, not to 200 000
+    plan = engine_plan.make_plan([with_mc(dataclasses.replace(CFG, episodes=1000), chunk_size=300)], vectorize=False)
+    assert (plan.size, plan.n_chunks) == (300, 4)
+
+
+def test_the_estimate_covers_what_the_compiled_chunk_needs():
+    """XLA's own account of the run program (arguments, outputs, temporaries) is within the estimate."""
+    cfg = with_mc(dataclasses.replace(CFG, episodes=512, steps=40), chunk_size=512, shard=False)
+    plan = engine_plan.make_plan([cfg], vectorize=False)
+    acc = engine_plan.device_acc(plan, [[plan.empty_acc(g) for g in plan.groups]])
+    prog = engine_plan.compile_plan(plan, acc)
+    stats = prog.runs[0].memory_analysis()
+    used = stats.argument_size_in_bytes + stats.output_size_in_bytes + stats.temp_size_in_bytes
+    device, host = budget.per_episode_bytes(plan.plant.signals, plan.groups, cfg.steps, cfg.dtype)
+    estimate = plan.batch * device
+    assert used <= estimate <= 4 * used, (used, estimate)
+    assert host > 0
+
+
+def test_a_chunk_that_cannot_fit_is_refused_with_the_estimate_and_the_largest_that_would():
+    plan = engine_plan.make_plan([CFG], vectorize=False)
+    free = (50 * 2**20, 50 * 2**20, "a small device")  # 50 MiB free
+    with pytest.raises(ValueError) as info:
+        budget.check_fits(100_000, 0, plan.plant.signals, plan.groups, CFG.steps, CFG.dtype, 100_000, available=free)
+    msg = str(info.value)
+    assert msg.startswith("mc.chunk_size = 100000: a chunk of 100000 episodes needs about ")
+    assert "GiB on the device" in msg and "a small device" in msg
+    largest = int(msg.split("the largest chunk that fits is about ")[1].split()[0])
+    device, _ = budget.per_episode_bytes(plan.plant.signals, plan.groups, CFG.steps, CFG.dtype)
+    assert 0 < largest <= budget.USABLE * free[0] / device < largest + 8  # the largest multiple of 8 that fits
+    budget.check_fits(largest, 0, plan.plant.signals, plan.groups, CFG.steps, CFG.dtype, largest, available=free)
+    with pytest.raises(ValueError, match=r"not even the smallest chunk \(16 episodes\) fits"):
+        budget.check_fits(16, 0, plan.plant.signals, plan.groups, CFG.steps, CFG.dtype, 16,
+                          available=(1e5, 1e9, "a tiny device"), n_devices=2)
+
+
+def _cli(tmp_path, *args):
+    env = {**os.environ, "JAX_LOG_COMPILES": "1"}
+    return subprocess.run([sys.executable, "-m", "carx_jax.cli", f"hydra.run.dir={tmp_path / 'run'}",
+                           "mc.compile_cache=off", "output.figures=false", *args], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=600)
+
+
+@pytest.mark.slow
+def test_a_huge_chunk_size_with_few_episodes_runs_small(tmp_path):
+    """Before the cap, episodes=20 mc.chunk_size=200000 padded the chunk to 200 000 episodes (72 s, 12.9 GB)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    out = _cli(tmp_path, "episodes=20", "mc.chunk_size=200000")
+    assert out.returncode == 0, out.stderr
+    peak_mib = max(before, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024
+    assert peak_mib < 1500, peak_mib  # a 24-episode chunk, not a 200 000-episode one
+    assert (tmp_path / "run" / "summary.json").is_file()
+
+
+def test_a_chunk_beyond_the_memory_is_refused_before_anything_compiles(tmp_path):
+    out = _cli(tmp_path, "episodes=100000000", "mc.chunk_size=100000000")
+    assert out.returncode == 2, out.stderr
+    lines = [line for line in out.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("carx-jax: error: mc.chunk_size = 100000000: a chunk of "), lines
+    assert "the largest chunk that fits is about" in lines[0]
+    assert "Compiling" not in out.stdout + out.stderr and "Traceback" not in out.stderr
+    assert not (tmp_path / "run").exists()  # refused before Hydra made the run folder
