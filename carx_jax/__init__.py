@@ -32,6 +32,8 @@ from carx_jax.results import load_run, load_sweep  # noqa: E402
 from carx_jax.summary import Summary  # noqa: E402
 from carx_jax.types import Trajectory  # noqa: E402
 
+from carx_jax import montecarlo  # noqa: E402  (carx_jax.montecarlo.run after a plain `import carx_jax`)
+
 __version__ = "0.3.0"
 
 __all__ = [

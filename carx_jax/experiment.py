@@ -1,6 +1,6 @@
 """Run an experiment's conditions on common noise and write its files (no Hydra here).
 
-Files written to ``outdir`` (see docs/results.md; :func:`carx_jax.load_run` reads them back):
+Files written to ``outdir`` (docs/configuration.md, "Output files"; :func:`carx_jax.load_run` reads them back):
   * ``summary.json``: the typed :class:`~carx_jax.summary.Summary` (config, per condition and
     agent the statistics with 95% CIs, per-step curves, the reference paired against every
     other condition); the same bytes for the same config; ``summary.md``, the same as tables;

@@ -3,7 +3,7 @@
 ``summary.json`` is ``Summary.to_json()`` written with sorted keys; every reader
 (``summary.md``, the figures, ``carx-jax-report``, :func:`carx_jax.load_run`)
 goes through :meth:`Summary.from_json`, which checks the file once and says
-what is wrong with it. The layout (see ``docs/results.md``)::
+what is wrong with it. The layout (docs/configuration.md, "Output files")::
 
     {"config": {...},                         # the entries that decide the numbers
      "reference": "coupled",                  # paired against every other condition

@@ -16,14 +16,17 @@ import numpy as np
 import pytest
 
 import carx_jax
-from carx_jax import controllers, episode, load_config, montecarlo, plants
+from carx_jax import controllers, episode, experiment, load_config, montecarlo, plants
 
 DOCS = pathlib.Path(__file__).resolve().parents[1] / "docs"
 
 
+def python_blocks(guide: str) -> list[str]:
+    return re.findall(r"```python\n(.*?)```", (DOCS / guide).read_text(), re.S)
+
+
 def guide_module(name: str, guide: str):
-    text = (DOCS / guide).read_text()
-    code = re.search(r"```python\n(.*?)```", text, re.S).group(1)
+    code = python_blocks(guide)[0]
     module = types.ModuleType(name)
     sys.modules[name] = module  # the dataclasses resolve their annotations through it
     exec(compile(code, str(DOCS / guide), "exec"), module.__dict__)
@@ -58,7 +61,7 @@ def test_the_proportional_controller_runs_beside_the_paper_agents(registered):
     np.testing.assert_array_equal(p.error, goal - p.y)  # its own info, recorded
     np.testing.assert_array_equal(p.u, np.clip(0.5 * (goal - p.y), -1.0, 1.0))  # the rule, step by step
     assert np.any(np.abs(p.u) == 1.0) and np.any(np.abs(p.u) < 1.0)  # both sides of the clip exercised
-    summary = carx_jax.experiment.summarize(cfg, res)
+    summary = experiment.summarize(cfg, res)
     assert summary.conditions["p_half"].controller == "proportional"
     assert "mean_surprise" not in summary.conditions["p_half"].metrics
     assert summary.pair("p_half").first == "coupled"
@@ -88,3 +91,15 @@ def test_the_lag_plant_composes_and_runs_every_kind_of_condition(registered):
     assert np.all(np.isfinite(arx.summaries["mean_surprise"])) and np.any(arx.kept.u != 0)
     s = arx.kept.surprise[:, :, 0]
     assert s[:, -10:].mean() < s[:, :10].mean()
+
+
+@pytest.mark.parametrize("guide", ["adding-a-plant.md", "adding-a-controller.md"])
+def test_the_guides_usage_examples_run_as_written(registered, guide):
+    """Every Python block after the module (how to use it) runs, on the module just registered."""
+    blocks = python_blocks(guide)[1:]
+    assert blocks
+    for code in blocks:
+        namespace: dict = {}
+        exec(compile(code, guide, "exec"), namespace)
+        results = namespace["results"]
+        assert results and all(r.summaries["finite"].all() for r in results.values())

@@ -1,5 +1,5 @@
 """Reliability, tried as a hostile user would: kills, two writers, failed writes, divergence,
-long horizons and byte-for-byte reproducibility (the README's "Reliability" section).
+long horizons and byte-for-byte reproducibility (docs/reliability.md).
 
 The CLI tests run the real ``carx-jax`` command in subprocesses; they share one persistent
 compilation cache (in a temporary folder) so that only the first run of a shape compiles.

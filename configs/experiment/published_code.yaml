@@ -1,5 +1,5 @@
 # @package _global_
-# Reproduce the authors' published code (see README, "Paper vs published code"):
+# Reproduce the authors' published code (docs/model.md, "Paper vs published code"):
 # its plant update puts the control into the velocity twice, and its EFE is twice
 # the paper's J with the same control prior.
 plant:
