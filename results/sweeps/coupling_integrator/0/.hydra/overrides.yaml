@@ -2,3 +2,4 @@
 - agent.efe_form=paper
 - +sweep=coupling_integrator
 - output.figures=False
+- mc.progress=log

@@ -122,10 +122,11 @@ hydra:
     - agent.efe_form=legacy
     - +sweep=coupling_integrator
     - output.figures=False
+    - mc.progress=log
   job:
     name: carx-jax
     chdir: false
-    override_dirname: +sweep=coupling_integrator,agent.efe_form=legacy,output.figures=False,plant.integrator=verlet
+    override_dirname: +sweep=coupling_integrator,agent.efe_form=legacy,mc.progress=log,output.figures=False,plant.integrator=verlet
     id: '1'
     num: 1
     config_name: config

@@ -122,10 +122,11 @@ hydra:
     - agent.efe_form=paper
     - +sweep=coupling_integrator
     - output.figures=False
+    - mc.progress=log
   job:
     name: carx-jax
     chdir: false
-    override_dirname: +sweep=coupling_integrator,agent.efe_form=paper,output.figures=False,plant.integrator=legacy
+    override_dirname: +sweep=coupling_integrator,agent.efe_form=paper,mc.progress=log,output.figures=False,plant.integrator=legacy
     id: '4'
     num: 4
     config_name: config

@@ -120,10 +120,11 @@ hydra:
     - plant.obs_noise_var=1e-06
     - +sweep=noise
     - output.figures=False
+    - mc.progress=log
   job:
     name: carx-jax
     chdir: false
-    override_dirname: +sweep=noise,output.figures=False,plant.obs_noise_var=1e-06
+    override_dirname: +sweep=noise,mc.progress=log,output.figures=False,plant.obs_noise_var=1e-06
     id: '1'
     num: 1
     config_name: config

@@ -1,3 +1,27 @@
+seed: 0
+episodes: 2000
+steps: 90
+dtype: float64
+conditions:
+- coupled
+- uncoupled
+mc:
+  chunk_size: 1000
+  keep_trajectories: 16
+  progress: log
+  log_every_s: 10.0
+  vectorize_sweep: false
+  shard: true
+  compile_cache: auto
+stats:
+  settle_tol: 0.1
+  reference: null
+output:
+  figures: false
+  figure_episode: 0
+  figure_format: png
+  trajectories: true
+  episode_stats: true
 plant:
   name: msd_chain
   integrator: verlet
@@ -21,6 +45,7 @@ plant:
   u_min: -1.0
   u_max: 1.0
   obs_noise_var: 1.0e-05
+  process_noise_var: 0.0
 agent:
   coupled: true
   efe_form: paper
@@ -44,26 +69,3 @@ agent:
     variance: true
     info_gain: true
     control_prior: true
-seed: 0
-episodes: 2000
-steps: 90
-dtype: float64
-conditions:
-- coupled
-- uncoupled
-mc:
-  chunk_size: 1000
-  keep_trajectories: 16
-  progress: auto
-  log_every_s: 10.0
-  vectorize_sweep: false
-  shard: true
-  compile_cache: auto
-stats:
-  settle_tol: 0.1
-output:
-  figures: false
-  figure_episode: 0
-  figure_format: png
-  trajectories: true
-  episode_stats: true

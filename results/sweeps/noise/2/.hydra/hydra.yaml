@@ -120,10 +120,11 @@ hydra:
     - plant.obs_noise_var=1e-05
     - +sweep=noise
     - output.figures=False
+    - mc.progress=log
   job:
     name: carx-jax
     chdir: false
-    override_dirname: +sweep=noise,output.figures=False,plant.obs_noise_var=1e-05
+    override_dirname: +sweep=noise,mc.progress=log,output.figures=False,plant.obs_noise_var=1e-05
     id: '2'
     num: 2
     config_name: config

@@ -1,3 +1,4 @@
 - plant.obs_noise_var=1e-05
 - +sweep=noise
 - output.figures=False
+- mc.progress=log

@@ -120,10 +120,11 @@ hydra:
     - plant.obs_noise_var=0.0001
     - +sweep=noise
     - output.figures=False
+    - mc.progress=log
   job:
     name: carx-jax
     chdir: false
-    override_dirname: +sweep=noise,output.figures=False,plant.obs_noise_var=0.0001
+    override_dirname: +sweep=noise,mc.progress=log,output.figures=False,plant.obs_noise_var=0.0001
     id: '3'
     num: 3
     config_name: config

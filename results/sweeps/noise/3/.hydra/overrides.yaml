@@ -1,3 +1,4 @@
 - plant.obs_noise_var=0.0001
 - +sweep=noise
 - output.figures=False
+- mc.progress=log

@@ -120,10 +120,11 @@ hydra:
     - plant.obs_noise_var=0.01
     - +sweep=noise
     - output.figures=False
+    - mc.progress=log
   job:
     name: carx-jax
     chdir: false
-    override_dirname: +sweep=noise,output.figures=False,plant.obs_noise_var=0.01
+    override_dirname: +sweep=noise,mc.progress=log,output.figures=False,plant.obs_noise_var=0.01
     id: '5'
     num: 5
     config_name: config
