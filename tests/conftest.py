@@ -20,6 +20,21 @@ def oracle_kwargs(cfg):
     return kwargs_from_config(cfg)
 
 
+#: Parametrized cases that run only in the full suite (marked here, so the test files stay as they are): the
+#: quick tier (-m "not slow") keeps one case of each kind.
+_SLOW_CASES = (
+    ("test_oracle_match.py::test_rollout_matches_oracle[", ("exact", "legacy-False", "legacy-True-legacy")),
+    ("test_grid_search.py::test_stationary_equals_full_on_random_beliefs[", ("-legacy-",)),
+)
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        for prefix, parts in _SLOW_CASES:
+            if prefix in item.nodeid and any(p in item.nodeid.split("[", 1)[1] for p in parts):
+                item.add_marker(pytest.mark.slow)
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(20241)

@@ -199,6 +199,7 @@ def test_load_config_names_field_value_allowed(overrides, field, value, allowed)
     assert "\n" not in str(err)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("index", range(len(BAD)), ids=IDS)
 def test_cli_one_line_no_traceback_no_compile_no_folder(runs, index):
     overrides, field, value, allowed = BAD[index]
@@ -217,6 +218,7 @@ def test_cli_one_line_no_traceback_no_compile_no_folder(runs, index):
     assert report.main([str(folder), "--quiet"]) == 1  # "no jobs"
 
 
+@pytest.mark.slow
 def test_sweep_bad_job_fails_alone(runs):
     out, folder = runs["sweep"]
     multi = folder / "multi"
@@ -249,6 +251,7 @@ def test_sweep_bad_job_fails_alone(runs):
     assert out.stderr.rstrip().endswith("agent.eta = -1.0: must be >= 0")
 
 
+@pytest.mark.slow
 def test_report_lists_the_failed_job_and_aggregates_the_good_ones(runs):
     _, folder = runs["sweep"]
     multi = folder / "multi"
@@ -285,6 +288,7 @@ def test_report_error_json_wins_over_a_stale_summary(tmp_path):
     assert "error.json unreadable" in report.write_report(tmp_path / "m")["failures"][0]
 
 
+@pytest.mark.slow
 def test_vectorized_sweep_with_a_bad_value_is_refused_whole_before_compiling(runs):
     out, folder = runs["vec_bad"]
     assert out.returncode == 2, out.stderr
@@ -295,6 +299,7 @@ def test_vectorized_sweep_with_a_bad_value_is_refused_whole_before_compiling(run
     assert not (folder / "bad").exists()
 
 
+@pytest.mark.slow
 def test_vectorized_sweep_from_a_searchpath_preset_runs(runs):
     """Positive control for the refusal above: the same preset mechanism with valid values runs."""
     out, folder = runs["vec_good"]
@@ -305,6 +310,7 @@ def test_vectorized_sweep_from_a_searchpath_preset_runs(runs):
     assert report.main([str(folder / "good"), "--quiet"]) == 0
 
 
+@pytest.mark.slow
 def test_vectorized_sweep_of_shapes_is_refused_and_leaves_no_job_folders(runs):
     out, folder = runs["vec_shape"]
     assert out.returncode == 2, out.stderr
@@ -314,6 +320,7 @@ def test_vectorized_sweep_of_shapes_is_refused_and_leaves_no_job_folders(runs):
     assert not (folder / "grid").exists()
 
 
+@pytest.mark.slow
 def test_vectorized_sweep_under_multirun_is_refused(runs):
     out, folder = runs["vec_multirun"]
     assert out.returncode == 2, out.stderr
@@ -323,6 +330,7 @@ def test_vectorized_sweep_under_multirun_is_refused(runs):
     assert not (folder / "vm").exists()
 
 
+@pytest.mark.slow
 def test_mismatched_run_folder_refused_before_hydra_rewrites_it(runs):
     out, folder = runs["mismatch"]
     assert out.returncode == 2, out.stderr

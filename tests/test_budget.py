@@ -76,6 +76,7 @@ def test_a_huge_chunk_size_with_few_episodes_runs_small(tmp_path):
     assert (tmp_path / "run" / "summary.json").is_file()
 
 
+@pytest.mark.slow
 def test_a_chunk_beyond_the_memory_is_refused_before_anything_compiles(tmp_path):
     out = _cli(tmp_path, "episodes=100000000", "mc.chunk_size=100000000")
     assert out.returncode == 2, out.stderr

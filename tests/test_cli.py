@@ -55,6 +55,7 @@ def test_cli_writes_summary_trajectories_and_figures(tmp_path):
     assert not list(run.glob(".*.tmp"))  # no temporary files left behind
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "override,field",
     [
@@ -74,6 +75,7 @@ def test_cli_bad_value_one_clear_line_no_traceback_no_compile(tmp_path, override
     assert not (tmp_path / "run").exists()  # validated before Hydra makes the folder
 
 
+@pytest.mark.slow
 def test_cli_unknown_key_fails(tmp_path):
     out = run_cli(tmp_path, "agent.colour=red")
     assert out.returncode != 0
@@ -122,6 +124,7 @@ def test_launchers_give_the_basic_launcher_numbers(tmp_path):
             assert json.loads((tmp_path / name / str(k) / "summary.json").read_text()) == a, (name, k)
 
 
+@pytest.mark.slow
 def test_slurm_launcher_config_composes(tmp_path):
     """No SLURM here: check that hydra/launcher=slurm composes into submitit's SLURM launcher with our values."""
     out = subprocess.run([sys.executable, "-m", "carx_jax.cli", "hydra/launcher=slurm", "--cfg", "hydra"],

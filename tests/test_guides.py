@@ -93,6 +93,7 @@ def test_the_lag_plant_composes_and_runs_every_kind_of_condition(registered):
     assert s[:, -10:].mean() < s[:, :10].mean()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("guide", ["adding-a-plant.md", "adding-a-controller.md"])
 def test_the_guides_usage_examples_run_as_written(registered, guide):
     """Every Python block after the module (how to use it) runs, on the module just registered."""

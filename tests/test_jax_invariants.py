@@ -5,6 +5,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import carx_jax
 from carx_jax import controllers, plants
@@ -22,6 +23,7 @@ def parts(cfg):
     return plants.build(cfg.plant, jnp.float64), controllers.build("arx_efe", cfg.agent, cfg.context())
 
 
+@pytest.mark.slow
 def test_jit_equals_no_jit():
     plant, ctrl = parts(CFG)
     goal = ro.goal_of(CFG, jnp.float64)
@@ -60,6 +62,7 @@ def test_second_call_does_not_recompile():
     assert fn._cache_size() == size
 
 
+@pytest.mark.slow
 def test_episode_result_does_not_depend_on_batch_size():
     noise = ro.episode_noise(0, np.arange(20), CFG.steps, 2)
     ref = _fields(carx_jax.rollout(CFG, noise))
@@ -88,6 +91,7 @@ def test_same_seed_identical_bytes_and_common_noise_across_conditions():
     np.testing.assert_array_equal(np.asarray(a.y)[:, 0], np.asarray(unc.y)[:, 0])
 
 
+@pytest.mark.slow
 def test_float32_option_runs_in_single_precision_and_stays_close():
     cfg32 = dataclasses.replace(CFG, dtype="float32", steps=10)
     t32 = carx_jax.simulate(cfg32)

@@ -91,6 +91,7 @@ def _sequential(x):
     return acc
 
 
+@pytest.mark.slow
 def test_summaries_and_step_sums_are_sequential_sums_to_the_bit():
     """Tallied in the scan and summed on the host, the numbers are the plain sequential
     sums of the trajectories, diverged episodes included (values kept, excluded from the sums)."""
@@ -126,6 +127,7 @@ def test_chunk_noise_program_draws_episode_noise_to_the_bit():
     np.testing.assert_array_equal(got, np.moveaxis(want, 1, 0))
 
 
+@pytest.mark.slow
 def test_only_the_first_episodes_keep_trajectories():
     r = mc.run(with_mc(BASE, keep_trajectories=3))
     assert r["coupled"].kept.y.shape == (3, STEPS, 2)
@@ -177,6 +179,7 @@ def test_folder_with_another_config_is_refused(tmp_path):
     mc.run(with_mc(small, progress="log"), run_dir=tmp_path)
 
 
+@pytest.mark.slow
 def test_diverged_episodes_are_flagged_and_excluded():
     """Negative damping makes the plant unstable; its episodes go non-finite."""
     cfg = dataclasses.replace(
@@ -236,6 +239,7 @@ def test_sharded_over_two_host_devices_gives_the_same_numbers(tmp_path):
         np.testing.assert_array_equal(out[1][k], out[2][k], err_msg=k)
 
 
+@pytest.mark.slow
 def test_vectorized_sweep_gives_the_one_run_per_value_numbers():
     values = [(1e-5, 1.0, 1e-3, "verlet"), (1e-3, 2.0, 1e-2, "verlet"), (1e-7, 0.5, 0.0, "verlet")]
     cfgs = [

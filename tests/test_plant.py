@@ -43,11 +43,9 @@ def test_static_displacement_under_constant_control(integrator):
     np.testing.assert_allclose(s[:2], [0.5, 1.0], atol=TOL)
     np.testing.assert_allclose(s[2:], 0.0, atol=TOL)
     # and the plant really goes there when the control is held (damped: it settles)
-    state = jnp.zeros(4)
     step = msd.discretize(p, integrator=integrator, substeps=120)
-    for _ in range(3000):
-        state = msd.step(step, state, jnp.asarray(u))
-    np.testing.assert_allclose(np.asarray(state), s, atol=1e-9)
+    hold = jax.jit(lambda s0: jax.lax.fori_loop(0, 3000, lambda _, st: msd.step(step, st, jnp.asarray(u)), s0))
+    np.testing.assert_allclose(np.asarray(hold(jnp.zeros(4))), s, atol=1e-9)
 
 
 def test_legacy_static_displacement_is_doubled():

@@ -98,6 +98,7 @@ def test_files_and_panels_show_the_episode_on_the_task_time_axis(tmp_path, rng, 
     assert rows == list(MODEL)
 
 
+@pytest.mark.slow
 def test_texts_name_the_task_and_conditions(tmp_path, rng):
     with matplotlib.rc_context({"svg.fonttype": "none"}):  # keep text as text
         paths = paper_figures(conditions(rng), task=TASK, outdir=tmp_path, fmt="svg")

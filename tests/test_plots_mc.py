@@ -110,6 +110,7 @@ def test_band_texts_name_the_task_and_conditions(tmp_path, rng):
     assert "agent 2 is passive" in svg["mc_control"] and "input limits" in svg["mc_control"]
 
 
+@pytest.mark.slow
 def test_band_figures_from_json_and_without_task(tmp_path, rng):
     summary = fake_summary(rng)
     paths = mc_band_figures(summary.to_json(), outdir=tmp_path / "json", dpi=30)  # summary.json's mapping
@@ -121,6 +122,7 @@ def test_band_figures_from_json_and_without_task(tmp_path, rng):
     assert "agent 3 (output 3): input 3" in text and ">step<" in text and "time [s]" not in text
 
 
+@pytest.mark.slow
 def test_band_figures_survive_undefined_values(tmp_path, rng):
     summary = fake_summary(rng)
     c = summary.conditions["coupled_eta_2"].per_step

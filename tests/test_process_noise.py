@@ -35,6 +35,7 @@ def test_every_condition_sees_the_same_disturbance(noisy):
     assert np.std(res["zero"].kept.z[:, -1], axis=0).min() > 0  # the disturbance moved the masses
 
 
+@pytest.mark.slow
 def test_the_observation_noise_is_the_same_with_and_without_process_noise(noisy):
     cfg, res = noisy
     quiet = montecarlo.run(cfg_with(0.0))

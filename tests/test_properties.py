@@ -322,6 +322,7 @@ def efe_check(form, c):
     return j_oracle[idx] - j_oracle.min(), bound, int(np.sum(j_oracle <= j_oracle.min() + EFE_C * bound))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("form", ["paper", "legacy"])
 @props(200)
 @given(c=efe_cases())
@@ -469,6 +470,7 @@ def plant_energy_check(integrator, case):
     return rel, bound, e
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("integrator", ["exact", "verlet"])
 @props(120)
 @given(case=plant_cases())
@@ -478,6 +480,7 @@ def test_energy_never_increases(integrator, case):
     assert rel.max() <= PLANT_C * bound, (rel.max(), bound)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("integrator", ["exact", "verlet"])
 @props(60)
 @given(case=plant_cases(damped=False))
@@ -536,6 +539,7 @@ def test_legacy_energy_balance(case):
     assert abs(lhs - rhs) <= SUBSTEP_C * substep_tolerance(h, s0, s1), (lhs, rhs)
 
 
+@pytest.mark.slow
 @props(80)
 @given(case=plant_cases(damped=False))
 def test_legacy_energy_grows_without_damping(case):

@@ -81,6 +81,7 @@ def reference(tmp_path_factory, cache):
 # --------------------------------------------------------------------------- kills and resume
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL], ids=["SIGINT", "SIGTERM", "SIGKILL"])
 def test_killed_run_leaves_complete_chunks_and_resumes_to_the_same_bytes(tmp_path, cache, reference, sig):
     run_dir = tmp_path / "run"
@@ -147,6 +148,7 @@ def test_signals_stop_a_block_only_where_it_checks(capfd):
         pytest.fail(f"a signal raised where no check was: {err!r}")
 
 
+@pytest.mark.slow
 def test_a_second_process_on_a_busy_folder_is_refused(tmp_path, cache, reference):
     run_dir = tmp_path / "run"
     slow = [*LONG, "mc.chunk_size=1"]  # 3000 chunk files: the first run is still busy when the second starts
@@ -166,6 +168,7 @@ def test_a_second_process_on_a_busy_folder_is_refused(tmp_path, cache, reference
         assert (run_dir / name).read_bytes() == reference[name], name
 
 
+@pytest.mark.slow
 def test_folder_lock_is_exclusive_across_processes_and_dies_with_its_holder(tmp_path):
     holder = subprocess.Popen(
         [sys.executable, "-c", "import sys, time; from carx_jax import io\n"
@@ -215,6 +218,7 @@ def test_a_failed_write_raises_a_clear_error_and_keeps_earlier_results(tmp_path,
     assert not list(tmp_path.rglob(".*.tmp"))
 
 
+@pytest.mark.slow
 def test_cli_unwritable_places_give_one_clear_line(tmp_path, cache):
     blocker = tmp_path / "a_file"
     blocker.write_text("not a folder")
@@ -233,6 +237,7 @@ def test_cli_unwritable_places_give_one_clear_line(tmp_path, cache):
 # --------------------------------------------------------------------------- reproducibility
 
 
+@pytest.mark.slow
 def test_same_command_gives_identical_bytes_across_processes_chunk_sizes_and_device_counts(tmp_path, cache):
     args = ["episodes=40", "steps=20", "mc.keep_trajectories=40", "output.figures=false"]
     variants = {
@@ -258,6 +263,7 @@ def test_same_command_gives_identical_bytes_across_processes_chunk_sizes_and_dev
             assert data == files["first"][f], (name, f)
 
 
+@pytest.mark.slow
 def test_run_folder_records_what_is_needed_to_repeat_it(tmp_path, cache):
     run_dir = tmp_path / "run"
     res = run_cli(run_dir, ["episodes=8", "steps=5", "output.figures=false", "agent.eta=0.5"], cache)
@@ -276,6 +282,7 @@ def test_run_folder_records_what_is_needed_to_repeat_it(tmp_path, cache):
 # --------------------------------------------------------------------------- divergence
 
 
+@pytest.mark.slow
 def test_diverging_episodes_are_counted_and_excluded_through_the_cli(tmp_path, cache):
     # negative damping (and a loud sensor): the plant is unstable and most, not all, episodes blow up
     run_dir = tmp_path / "run"
@@ -326,6 +333,7 @@ def final_beliefs(cfg, n_episodes=8):
                                pred_var=steps.info.pred_var, surprise=steps.info.surprise, goal_nll=steps.goal_nll)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("coupled", [True, False], ids=["coupled", "uncoupled"])
 def test_ten_thousand_steps_keep_the_precision_spd_and_beta_positive(coupled):
     cfg = ExperimentConfig(episodes=8, steps=10_000).with_condition("coupled" if coupled else "uncoupled")
@@ -349,6 +357,7 @@ def test_ten_thousand_steps_keep_the_precision_spd_and_beta_positive(coupled):
         assert np.all(chol[..., idx, :][..., :, ~other] == 0) and np.all(chol[..., :, idx][..., ~other, :] == 0)
 
 
+@pytest.mark.slow
 def test_float32_warning_names_the_horizon(caplog):
     import logging
 

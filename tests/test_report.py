@@ -309,6 +309,7 @@ def test_passive_agent_has_no_control_cells(tmp_path):
     assert all(r["control_effort"] is not None for r in active)
 
 
+@pytest.mark.slow
 def test_typed_values_of_every_kind(tmp_path):
     """float, int, str and list values from config.yaml; the override text where config.yaml lacks the key."""
     root = tmp_path / "m"
@@ -361,6 +362,7 @@ def test_override_values_read_as_yaml():
     assert swept.text(1e-05) == "1e-05" and swept.text([1.0, "a"]) == '[1.0, "a"]' and swept.text(True) == "true"
 
 
+@pytest.mark.slow
 def test_main_prints_failed_job_and_summary(tmp_path, capsys):
     root = make_sweep(tmp_path / "multirun", integrators=("euler",))  # jobs 0-2 ok, 3-5 failed
     out = tmp_path / "report"
@@ -478,6 +480,7 @@ def test_condition_colors_are_the_run_figures_colours():
     assert len(set(a.values())) == 3
 
 
+@pytest.mark.slow
 def test_python_m_runs_the_command(tmp_path):
     root = tmp_path / "m"
     write_job(root, "0", ["a=1"], make_summary(0, agents=1))
