@@ -310,7 +310,11 @@ def main() -> None:
     """Console-script entry point."""
     experiment.prepare_process()
     register_resolvers()
-    register_defaults()
+    try:
+        register_defaults()  # imports the plants and controllers, CARX_JAX_PLUGINS among them
+    except ImportError as err:
+        _error(err)
+        sys.exit(2)
     argv = sys.argv[1:]
     problem = _preflight(argv)
     if problem is not None:

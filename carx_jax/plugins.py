@@ -14,6 +14,13 @@ ENV = "CARX_JAX_PLUGINS"
 _loaded: set[str] = set()
 
 
+def load_modules(builtin) -> None:
+    """Import a registry's shipped modules (``builtin``), then the plugins: a registry's first read."""
+    for module in builtin:
+        importlib.import_module(module)
+    load_plugins()
+
+
 def load_plugins() -> None:
     """Import every module named in ``CARX_JAX_PLUGINS`` (once each); ImportError names the variable."""
     for name in (m.strip() for m in os.environ.get(ENV, "").split(",")):
@@ -25,4 +32,4 @@ def load_plugins() -> None:
             _loaded.add(name)
 
 
-__all__ = ["ENV", "load_plugins"]
+__all__ = ["ENV", "load_modules", "load_plugins"]

@@ -148,3 +148,33 @@ def test_bad_sweep_job_fails_alone_with_the_joblib_launcher(tmp_path):
     assert json.loads((tmp_path / "j" / "1" / "error.json").read_text())["error"] == "agent.eta = -1.0: must be >= 0"
     assert not (tmp_path / "j" / "1" / "summary.json").exists()
     assert out.stderr.rstrip().splitlines()[-1].startswith("  job 1 (agent.eta=-1.0 ")
+
+
+@pytest.mark.slow
+def test_cli_runs_four_conditions_and_writes_every_file_for_them(tmp_path):
+    out = run_cli(tmp_path, "conditions=[coupled,uncoupled,zero,constant]", "episodes=6", "steps=10",
+                  "mc.keep_trajectories=3")
+    assert out.returncode == 0, out.stderr
+    run = tmp_path / "run"
+    summary = json.loads((run / "summary.json").read_text())
+    names = ["coupled", "uncoupled", "zero", "constant"]
+    assert summary["condition_order"] == names
+    assert [p["second"] for p in summary["paired"]] == names[1:]
+    md = (run / "summary.md").read_text()
+    assert all(f"## Condition: {n}" in md for n in names) and md.count("## Paired:") == 3
+    episodes, traj = np.load(run / "episodes.npz"), np.load(run / "trajectories.npz")
+    for n in names:
+        assert episodes[f"{n}/control_effort"].shape == (6, 2) and traj[f"{n}/u"].shape == (3, 10, 2)
+    assert "zero/mean_surprise" not in episodes.files and "zero/surprise" not in traj.files
+    for n in names[1:]:
+        assert (run / f"mc_paired_{n}.png").stat().st_size > 10_000
+    assert not (run / "mc_paired_differences.png").exists()
+
+
+def test_cli_names_a_plugin_it_cannot_import(tmp_path):
+    env = {**os.environ, "CARX_JAX_PLUGINS": "no_such_module_here"}
+    out = subprocess.run([sys.executable, "-m", "carx_jax.cli", f"hydra.run.dir={tmp_path / 'run'}"], cwd=tmp_path,
+                         env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2
+    assert out.stderr.strip().splitlines() == [
+        "carx-jax: error: CARX_JAX_PLUGINS: cannot import 'no_such_module_here' (No module named 'no_such_module_here')"]

@@ -24,7 +24,6 @@ averaged per episode (``mean_<field>``) and per step (with 95% bands).
 from __future__ import annotations
 
 import dataclasses
-import importlib
 from typing import Any, Callable, NamedTuple
 
 from carx_jax.plants import Signals
@@ -70,11 +69,9 @@ def register(name: str, settings: type, factory: Callable[[Any, Context], Contro
 
 
 def _load_builtins() -> None:
-    from carx_jax.plugins import load_plugins
+    from carx_jax.plugins import load_modules
 
-    for module in BUILTIN:
-        importlib.import_module(module)
-    load_plugins()
+    load_modules(BUILTIN)
 
 
 def names() -> tuple[str, ...]:

@@ -24,7 +24,6 @@ The integrator and every other static choice is made once, in the factory.
 from __future__ import annotations
 
 import dataclasses
-import importlib
 from typing import Any, Callable, NamedTuple
 
 
@@ -90,11 +89,9 @@ def register(name: str, config: type, build: Callable[[Any, Any], Plant], preset
 
 
 def _load_builtins() -> None:
-    from carx_jax.plugins import load_plugins
+    from carx_jax.plugins import load_modules
 
-    for module in BUILTIN:
-        importlib.import_module(module)
-    load_plugins()
+    load_modules(BUILTIN)
 
 
 def names() -> tuple[str, ...]:
