@@ -102,24 +102,26 @@ def run_in_session(cfgs: list[ExperimentConfig], run_dirs: list, *, vectorize: b
         n_real = min(size, cfg.episodes - lo)
         ids[n_real:] = lo + n_real - 1  # pad with the last episode
         noise = prog.noise(seed, jnp.asarray(ids, jnp.uint32))
-        return [run(plan.plant_params, constants, g.params, plan.goal, noise, plan.tol, a, jnp.int32(n_real))
-                for run, g, a in zip(prog.runs, plan.groups, accs)]
+        outs = [run(plan.plant_params, constants, g.params, plan.goal, noise, plan.tol, jnp.int32(n_real))
+                for run, g in zip(prog.runs, plan.groups)]
+        return [(o, fold(a, o.records, o.valid)) for o, fold, a in zip(outs, prog.folds, accs)]
 
     pending = launch(first, acc) if first < n_chunks else None
     for index in range(first, n_chunks):
         lo, hi = index * size, min((index + 1) * size, cfg.episodes)
-        outs, kept_here = pending, lo < plan.keep
+        kept_here = lo < plan.keep
+        outs, accs = [o for o, _ in pending], [a for _, a in pending]
         # the trajectories cross to the host only when the chunk holds kept episodes, and only those
-        host = jax.tree.map(np.asarray, [o._replace(kept=None, acc=None) for o in outs])
-        host = [h._replace(acc=o.acc, kept=_kept_lanes(o.kept, plan, g.size) if kept_here else None)
-                for h, o, g in zip(host, outs, plan.groups)]
+        host = jax.tree.map(np.asarray, [o._replace(kept=None, records=None, valid=None) for o in outs])
+        host = [(h._replace(kept=_kept_lanes(o.kept, plan, g.size) if kept_here else None), a)
+                for h, o, g, a in zip(host, outs, plan.groups, accs)]
         if index == first:
             compile_seconds = time.perf_counter() - t0  # the first call compiles (or loads the cache)
             progress.start_rate()
-        pending = launch(index + 1, [o.acc for o in outs]) if index + 1 < n_chunks else None
+        pending = launch(index + 1, accs) if index + 1 < n_chunks else None
         for k, job in enumerate(jobs):
-            job.add(index, lo, hi, [jax.tree.map(lambda a, k=k: a[k], h) for h in host] if plan.jobs else host,
-                    kept_here)
+            mine = [(jax.tree.map(lambda a, k=k: a[k], h), a[k]) for h, a in host] if plan.jobs else host
+            job.add(index, lo, hi, mine, kept_here)
         progress.update(hi - lo, label)
         io.check_stop()  # between chunks: every completed chunk is on disk
     progress.close()

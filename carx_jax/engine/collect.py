@@ -73,13 +73,14 @@ class Job:
                                            np.stack([data[f"{c}/acc/s2/{f}"] for c in g.names], axis=1))
                                        for f in widths}, widths)
 
-    def add(self, index: int, lo: int, hi: int, outs: list[ChunkOutput], kept_here: bool) -> None:
-        """Take chunk ``index`` (episodes [lo, hi)) from each group's lanes, lane e * C + c."""
+    def add(self, index: int, lo: int, hi: int, outs: list[tuple[ChunkOutput, Any]], kept_here: bool) -> None:
+        """Take chunk ``index`` (episodes [lo, hi)) from each group's lanes, lane e * C + c: per group
+        the chunk's output and the per-step sums after it."""
         record: dict[str, np.ndarray] = {"episodes": np.asarray([lo, hi])}
         n, cfg = hi - lo, self.cfg
-        for k, (g, out) in enumerate(zip(self.plan.groups, outs)):
-            self.acc[k] = out.acc
-            host_acc = tl.acc_fields(np.asarray(out.acc), self.plan.widths(g)) if self.run_dir is not None else None
+        for k, (g, (out, acc)) in enumerate(zip(self.plan.groups, outs)):
+            self.acc[k] = acc
+            host_acc = tl.acc_fields(np.asarray(acc), self.plan.widths(g)) if self.run_dir is not None else None
             for c, name in enumerate(g.names):
                 own = lambda a, c=c, C=g.size: np.asarray(a)[c::C][:n]  # noqa: E731
                 summ = tl.episode_summaries(tl.Tally(*jax.tree.map(own, tuple(out.tally))), own(out.final_z),

@@ -5,11 +5,13 @@
   ``fold_in(key(seed), e)`` (and its disturbances and controller keys, when the
   plant or a controller needs them), time-major;
 * ``runs[g](plant params, constants, controller params, goal, noise, settle_tol,
-  acc, n_real) -> ChunkOutput``: every condition of group g on every episode,
-  side by side (lane e * C + c), one scan over time that also keeps each
-  episode's :class:`~carx_jax.engine.tally.Tally`, then the episode-ordered
-  per-step sums on the device (:func:`~carx_jax.engine.tally.fold_steps`) and
-  the first lanes' full trajectories (the kept episodes).
+  n_real) -> ChunkOutput``: every condition of group g on every episode, side by
+  side (lane e * C + c), one scan over time that also keeps each episode's
+  :class:`~carx_jax.engine.tally.Tally` and records each step's per-step fields
+  and their squares;
+* ``folds[g](acc, records, valid) -> acc``: those records added to the run's
+  per-step sums in episode order, on the device
+  (:func:`~carx_jax.engine.tally.fold_steps`).
 
 Separate programs compile side by side (:func:`compile_programs`); nothing but
 the episode ids crosses to the device. With ``jobs > 0`` (a vectorised sweep)
@@ -44,7 +46,8 @@ class ChunkOutput(NamedTuple):
     tally: tl.Tally  # (lanes, ...)
     final_z: Any  # (lanes, outputs) true outputs after the last step
     final_u: Any  # (lanes, inputs) the last controls
-    acc: Any  # (steps, conditions, K): the run's per-step sums and sums of squares after this chunk
+    records: Any  # (steps, lanes, K): each step's per-step fields and their squares (for the fold)
+    valid: Any  # (lanes,) bool: a real episode that stayed finite
     kept: Step  # (steps, lanes, ...): every lane's trajectories, left on the device unless episodes are kept
 
 
@@ -52,6 +55,7 @@ class Programs(NamedTuple):
     prepare: Any
     noise: Any
     runs: tuple
+    folds: tuple
 
 
 def _noise_fn(steps: int, n_out: int, n_w: int, keys: bool, dtype):
@@ -72,7 +76,7 @@ def _run_fn(plant: plants.Plant, group: Group, steps: int, keep: int, mesh=None)
     n_cond = group.size
     tally_step = jax.vmap(lambda t, out, g, tol: tl.tally_step(t, out, g, tol, summary), in_axes=(0, 0, None, None))
 
-    def run(pp, constants, cp, goal: Goal, noise: Noise, settle_tol, acc, n_real):
+    def run(pp, constants, cp, goal: Goal, noise: Noise, settle_tol, n_real):
         episodes = noise.obs.shape[1]
         lanes = lambda a: None if a is None else jnp.repeat(a, n_cond, axis=1)  # noqa: E731
         obs, w, keys = lanes(noise.obs), lanes(noise.w), lanes(noise.keys)
@@ -85,10 +89,12 @@ def _run_fn(plant: plants.Plant, group: Group, steps: int, keep: int, mesh=None)
                                                 extra=lambda o: tl.record(o, fields))
         episode = jnp.arange(lanes_n) // n_cond
         valid = (episode < n_real) & tallies.finite
-        acc = tl.fold_steps(acc, records, valid, n_cond, mesh=mesh)
-        return ChunkOutput(tallies, out.z[-1], out.u[-1], acc, out)
+        return ChunkOutput(tallies, out.z[-1], out.u[-1], records, valid, out)
 
-    return run
+    def fold(acc, records, valid):
+        return tl.fold_steps(acc, records, valid, n_cond, mesh=mesh)
+
+    return run, fold
 
 
 def program_functions(plant: plants.Plant, groups: list[Group], steps: int, dtype: str, keep: int, jobs: int,
@@ -99,20 +105,24 @@ def program_functions(plant: plants.Plant, groups: list[Group], steps: int, dtyp
     prepare = plant.prepare
     mesh = jax.sharding.Mesh(np.asarray(jax.local_devices()[:n_devices]), ("episodes",)) if n_devices > 1 else None
     shard = lambda *axes: jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(*axes))  # noqa: E731
-    runs = [_run_fn(plant, g, steps, keep, mesh=mesh) for g in groups]
+    runs, folds = zip(*[_run_fn(plant, g, steps, keep, mesh=mesh) for g in groups])
     noise = _noise_fn(steps, sig.n_outputs, sig.disturbances, uses_key, dtype)
     if jobs:
         prepare = jax.vmap(prepare)
-        runs = [jax.vmap(r, in_axes=(0, 0, 0, 0, None, 0, 0, None)) for r in runs]
+        runs = [jax.vmap(r, in_axes=(0, 0, 0, 0, None, 0, None)) for r in runs]
+        folds = [jax.vmap(f) for f in folds]
     if n_devices == 1:
-        return Programs(jax.jit(prepare), jax.jit(noise), tuple(jax.jit(r) for r in runs))
+        return Programs(jax.jit(prepare), jax.jit(noise), tuple(jax.jit(r) for r in runs),
+                        tuple(jax.jit(f) for f in folds))
     lead = [None] * (1 if jobs else 0)
     lane = shard(*lead, "episodes")
-    out = ChunkOutput(tally=lane, final_z=lane, final_u=lane, acc=shard(), kept=shard(*lead, None, "episodes"))
+    steps_lane = shard(*lead, None, "episodes")
+    out = ChunkOutput(tally=lane, final_z=lane, final_u=lane, records=steps_lane, valid=lane, kept=steps_lane)
     return Programs(
         prepare=jax.jit(prepare, out_shardings=shard()),  # replicated
         noise=jax.jit(noise, out_shardings=shard(None, "episodes")),
         runs=tuple(jax.jit(r, out_shardings=out) for r in runs),
+        folds=tuple(jax.jit(f, out_shardings=shard()) for f in folds),
     )
 
 
@@ -147,12 +157,14 @@ def compile_programs(plant: plants.Plant, groups: list[Group], steps: int, dtype
             noise_low = prog.noise.lower(seed, ids)
             quick = {"xla_backend_optimization_level": 1} if jax.default_backend() == "cpu" else None
             noise = pool.submit(noise_low.compile, quick)
-            runs = []
-            for g, run, acc in zip(groups, prog.runs, accs):
-                low = run.lower(pp, prepare_low.out_info, g.params, goal, noise_low.out_info, tol, acc, n_real)
+            runs, folds = [], []
+            for g, run, fold, acc in zip(groups, prog.runs, prog.folds, accs):
+                low = run.lower(pp, prepare_low.out_info, g.params, goal, noise_low.out_info, tol, n_real)
+                out = low.out_info
+                folds.append(pool.submit(fold.lower(acc, out.records, out.valid).compile))
                 runs.append(low.compile() if len(groups) == 1 else pool.submit(low.compile))
             runs = [r if not isinstance(r, concurrent.futures.Future) else r.result() for r in runs]
-            _COMPILED[key] = Programs(prepare.result(), noise.result(), tuple(runs))
+            _COMPILED[key] = Programs(prepare.result(), noise.result(), tuple(runs), tuple(f.result() for f in folds))
         while len(_COMPILED) > _KEEP_COMPILED:
             _COMPILED.pop(next(iter(_COMPILED)))
     return _COMPILED[key]
