@@ -159,3 +159,19 @@ def test_bad_conditions_fail_in_one_line_naming_what_is_allowed(overrides, field
     assert info.value.field == field, str(info.value)
     assert allowed in info.value.allowed, str(info.value)
     assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("name", ["coupled", "zero", "constant"])
+def test_a_declared_info_is_what_the_step_returns(name):
+    """A factory that declares its info shapes (to spare the engine a trace) declares them right."""
+    import jax
+
+    from carx_jax import controllers
+
+    cfg = load_config(["conditions=[coupled,zero,constant]"])
+    ctrl = controllers.build(cfg.condition(name).controller, cfg.settings(name), cfg.context(name))
+    y0 = jax.ShapeDtypeStruct((2,), np.float64)
+    state = jax.eval_shape(ctrl.init, ctrl.params, y0)
+    _, u, info = jax.eval_shape(ctrl.step, ctrl.params, state, y0, None)
+    assert ctrl.info is not None and info._asdict() == ctrl.info
+    assert u.shape == (2,)

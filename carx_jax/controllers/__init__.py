@@ -18,7 +18,9 @@ decides the code (shapes, branches) is bound by the factory, and ``layout`` name
 it: conditions whose controllers have the same name and layout run in one
 compiled program, side by side, with their params stacked (the coupled and the
 uncoupled ARX-EFE agents share one). ``summary_fields`` are the ``info`` fields
-averaged per episode (``mean_<field>``) and per step (with 95% bands).
+averaged per episode (``mean_<field>``) and per step (with 95% bands). A
+factory may declare ``info``'s field shapes (saves tracing ``step`` once to learn
+them; a test checks the declaration against the trace).
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ class Controller(NamedTuple):
     layout: Any  # hashable
     summary_fields: tuple[str, ...] = ()
     uses_key: bool = False
+    info: dict | None = None  # optional: the info fields' shapes of one step (jax.ShapeDtypeStruct), else traced
 
 
 @dataclasses.dataclass(frozen=True)

@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -188,8 +189,9 @@ def build(settings: AgentConfig, ctx: controllers.Context) -> controllers.Contro
         nxt = State(beliefs=beliefs, mem=memory.Memory(yhist, memory.push(state.mem.uhist, u)), k=state.k + 1)
         return nxt, u, Info(pred_mean=act.pred_mean, pred_var=act.pred_var, surprise=surprise, efe=act.efe)
 
+    field = jax.ShapeDtypeStruct((n,), dtype)
     return controllers.Controller(name=NAME, init=init, step=step, params=params, layout=(spec, ctx.steps, ctx.dtype),
-                                  summary_fields=("surprise",))
+                                  summary_fields=("surprise",), info={f: field for f in Info._fields})
 
 
 controllers.register(NAME, AgentConfig, build, section="agent")

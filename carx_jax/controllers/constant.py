@@ -44,7 +44,8 @@ def build(settings: ConstantConfig, ctx: controllers.Context) -> controllers.Con
         return state, params, controllers.NoInfo()
 
     params = np.asarray(u, dtype=np.dtype(ctx.dtype))
-    return controllers.Controller(name=NAME, init=init, step=step, params=params, layout=(sig.n_inputs, ctx.dtype))
+    return controllers.Controller(name=NAME, init=init, step=step, params=params, layout=(sig.n_inputs, ctx.dtype),
+                                  info={})
 
 
 controllers.register(NAME, ConstantConfig, build)

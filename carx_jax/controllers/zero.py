@@ -25,7 +25,7 @@ def build(settings: ZeroConfig, ctx: controllers.Context) -> controllers.Control
     def step(params, state, y, key=None):
         return state, jnp.zeros((n_inputs,), dtype), controllers.NoInfo()
 
-    return controllers.Controller(name=NAME, init=init, step=step, params=(), layout=(n_inputs, ctx.dtype))
+    return controllers.Controller(name=NAME, init=init, step=step, params=(), layout=(n_inputs, ctx.dtype), info={})
 
 
 controllers.register(NAME, ZeroConfig, build)

@@ -104,10 +104,15 @@ def step_shapes(ctrl: controllers.Controller, cfg: ExperimentConfig) -> tuple[An
         # abstract evaluation, shapes only: nothing is compiled, so JAX_LOG_COMPILES has nothing to say
         with jax.log_compiles(False):
             state = jax.eval_shape(ctrl.init, params, y0)
-            _, _, info = jax.eval_shape(ctrl.step, params, state, y0, rng)
-        if not hasattr(info, "_asdict"):
-            raise TypeError(f"the {ctrl.name} controller's step must return its info as a NamedTuple, got {type(info)}")
-        _SHAPES[key] = (state, info._asdict())
+            if ctrl.info is not None:  # declared by the factory: no need to trace the step
+                info = dict(ctrl.info)
+            else:
+                _, _, traced = jax.eval_shape(ctrl.step, params, state, y0, rng)
+                if not hasattr(traced, "_asdict"):
+                    raise TypeError(f"the {ctrl.name} controller's step must return its info as a NamedTuple, "
+                                    f"got {type(traced)}")
+                info = traced._asdict()
+        _SHAPES[key] = (state, info)
     return _SHAPES[key]
 
 
