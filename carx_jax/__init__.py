@@ -54,6 +54,7 @@ __all__ = [
     "load_config",
     "load_run",
     "load_sweep",
+    "montecarlo",
     "rollout",
     "rollout_condition",
     "simulate",

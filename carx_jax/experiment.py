@@ -186,5 +186,5 @@ def _finish(cfg: ExperimentConfig, outdir: pathlib.Path, results, t0: float) -> 
     return summary
 
 
-__all__ = ["RunFolderError", "check_chunk", "check_folder", "check_sweep", "compile_cache", "environment_info", "prepare_process",
-           "run", "run_sweep", "summarize", "task_of", "write_outputs"]
+__all__ = ["RunFolderError", "check_chunk", "check_folder", "check_sweep", "compile_cache", "environment_info",
+           "prepare_process", "run", "run_sweep", "summarize", "task_of", "write_outputs"]
