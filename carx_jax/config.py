@@ -159,7 +159,7 @@ class ExperimentConfig:
     def context(self, name: str | None = None) -> controllers.Context:
         return controllers.Context(signals=self.signals, goal_mean=tuple(self.agent.goal_mean),
                                    goal_var=tuple(self.agent.goal_var), steps=self.steps, dtype=self.dtype,
-                                   where="condition" if name is None else f"condition {name}")
+                                   where="condition" if name is None else f"condition {name}", plant=self.plant)
 
     def with_condition(self, name: str | ConditionConfig) -> ExperimentConfig:
         """This config with only the named condition and, for an ARX-EFE one, ``agent`` set to its settings."""

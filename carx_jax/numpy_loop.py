@@ -15,43 +15,7 @@ import math
 
 import numpy as np
 
-
-def _chain(coef) -> np.ndarray:
-    k = np.asarray(coef, float)
-    n = len(k)
-    m = np.diag(k + np.append(k[1:], 0.0))
-    for i in range(n - 1):
-        m[i, i + 1] = m[i + 1, i] = -k[i + 1]
-    return m
-
-
-def _substep_fn(plant):
-    """One plant substep s -> s' with the control held, by the plant's integrator."""
-    n = len(plant.mass)
-    minv = 1.0 / np.asarray(plant.mass, float)
-    c, k, dt = _chain(plant.damping), _chain(plant.stiffness), plant.dt
-    acc = lambda z, v, u: minv * (-c @ v - k @ z + u)  # noqa: E731
-    if plant.integrator == "verlet":
-        lhs = np.eye(n) + 0.5 * dt * minv[:, None] * c
-
-        def verlet(s, u):
-            z, v = s[:n], s[n:]
-            a0 = acc(z, v, u)
-            z1 = z + dt * v + 0.5 * dt * dt * a0
-            return np.concatenate([z1, np.linalg.solve(lhs, v + 0.5 * dt * (a0 + minv * (-k @ z1 + u)))])
-
-        return verlet
-    if plant.integrator == "legacy":
-        return lambda s, u: s + dt * np.concatenate([s[n:], acc(s[:n], s[n:], u)]) + dt * np.concatenate(
-            [0.5 * dt * u * minv, u * minv])
-    # exact: the zero-order hold of one substep, by the matrix exponential of the augmented system
-    a = np.zeros((3 * n, 3 * n))
-    a[:n, n:2 * n] = np.eye(n)
-    a[n:2 * n, :n], a[n:2 * n, n:2 * n], a[n:2 * n, 2 * n:] = -minv[:, None] * k, -minv[:, None] * c, np.diag(minv)
-    from scipy.linalg import expm
-
-    e = expm(a * dt)
-    return lambda s, u: e[:2 * n, :2 * n] @ s + e[:2 * n, 2 * n:] @ u
+from carx_jax.plants import msd
 
 
 def episode(noise: np.ndarray, cfg) -> dict[str, np.ndarray]:
@@ -66,7 +30,7 @@ def episode(noise: np.ndarray, cfg) -> dict[str, np.ndarray]:
         (2.0 * np.arange(ag.n_grid) - (ag.n_grid - 1)) / (ag.n_grid - 1))
     terms = ag.efe_terms.names()
     scale = 1.0 if ag.efe_form == "paper" else 2.0
-    substep = _substep_fn(plant)
+    substep = msd.numpy_substep(plant)
     sd = math.sqrt(plant.obs_noise_var)
     mu = [np.zeros(d) for _ in range(n)]
     lam = [ag.lambda0 * np.eye(d) for _ in range(n)]

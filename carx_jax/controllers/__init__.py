@@ -44,7 +44,8 @@ class Controller(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class Context:
-    """What a factory may use besides its own settings: the plant's signals, the goal, the run."""
+    """What a factory may use besides its own settings: the plant's signals, the goal, the run, and
+    (for known-model controllers) the plant's config, whose ``linear_model()`` a linear plant has."""
 
     signals: Signals
     goal_mean: tuple[float, ...]
@@ -52,6 +53,19 @@ class Context:
     steps: int
     dtype: str
     where: str = "condition"  # the config path of the settings, for error messages
+    plant: Any = None  # the plant's config section
+
+    def linear_model(self):
+        """The plant's exact linear map over one agent step (:class:`carx_jax.plants.LinearModel`);
+        ConfigError when the plant has none (a known-model controller needs a linear plant)."""
+        from carx_jax.checks import ConfigError
+
+        model = getattr(self.plant, "linear_model", None)
+        if model is None:
+            raise ConfigError(self.where, getattr(self.plant, "name", None),
+                              "needs a linear plant (one with linear_model()): this controller is given the "
+                              "plant's exact map")
+        return model()
 
 
 class Entry(NamedTuple):

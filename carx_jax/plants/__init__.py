@@ -1,7 +1,9 @@
 """Plants: one self-contained module each, found by name in a registry.
 
 A plant module holds its config dataclass (schema, defaults and checks, and the
-methods ``signals()`` and ``static()``, which need no arrays), its
+methods ``signals()`` and ``static()``, which need no arrays; a linear plant also
+has ``linear_model()``, its exact map over an agent step for known-model
+controllers, :class:`LinearModel`), its
 traced params, its dynamics and its signals, and registers itself with
 :func:`register`. Nothing outside the module names its fields. The contract
 (:class:`Plant`, built by the module's factory from its config):
@@ -56,6 +58,21 @@ class Signals:
     @property
     def n_inputs(self) -> int:
         return len(self.inputs)
+
+
+class LinearModel(NamedTuple):
+    """A linear plant's exact map over one agent step, for known-model controllers (host NumPy, float64).
+
+    x' = phi x + gamma clip(u) + w_gamma w,  y = c x + sqrt(obs_noise_var) v,  x_0 = x0,
+    with w and v standard normal; ``w_gamma`` is (states, 0) for a plant without process noise.
+    """
+
+    phi: object  # (states, states)
+    gamma: object  # (states, inputs)
+    c: object  # (outputs, states)
+    x0: object  # (states,)
+    w_gamma: object  # (states, disturbances)
+    obs_noise_var: float
 
 
 class Plant(NamedTuple):
@@ -113,4 +130,4 @@ def build(cfg, dtype) -> Plant:
     return entry(cfg.name).build(cfg, dtype)
 
 
-__all__ = ["BUILTIN", "Entry", "Plant", "REGISTRY", "Signals", "build", "entry", "names", "register"]
+__all__ = ["BUILTIN", "Entry", "LinearModel", "Plant", "REGISTRY", "Signals", "build", "entry", "names", "register"]

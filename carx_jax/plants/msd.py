@@ -35,6 +35,7 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.scipy.linalg import expm
 
 from carx_jax import checks, linalg, plants
@@ -98,6 +99,10 @@ class MSDConfig:
     def static(self) -> tuple:
         """Everything about this plant that decides the compiled code."""
         return (NAME, self.integrator, self.substeps, self.n_masses, self.process_noise_var > 0)
+
+    def linear_model(self) -> plants.LinearModel:
+        """The exact map over one agent step (host NumPy), for known-model controllers."""
+        return linear_model(self)
 
     def signals(self) -> plants.Signals:
         n = self.n_masses
@@ -316,6 +321,64 @@ def make_params(cfg: MSDConfig, dtype) -> MSDParams:
         init_state=arr(tuple(cfg.init_position) + tuple(cfg.init_velocity)),
         process_noise_std=arr(cfg.process_noise_var) ** 0.5,
     )
+
+
+# --------------------------------------------------------------------------- the same plant in NumPy (host)
+
+
+def _np_chain(coef) -> np.ndarray:
+    k = np.asarray(coef, float)
+    n = len(k)
+    m = np.diag(k + np.append(k[1:], 0.0))
+    for i in range(n - 1):
+        m[i, i + 1] = m[i + 1, i] = -k[i + 1]
+    return m
+
+
+def numpy_substep(plant: MSDConfig):
+    """One substep ``s -> s'`` with the control held, by ``plant``'s integrator, in plain NumPy (float64):
+    for host-side models and the benchmark's NumPy loop."""
+    n = len(plant.mass)
+    minv = 1.0 / np.asarray(plant.mass, float)
+    c, k, dt = _np_chain(plant.damping), _np_chain(plant.stiffness), plant.dt
+    acc = lambda z, v, u: minv * (-c @ v - k @ z + u)  # noqa: E731
+    if plant.integrator == "verlet":
+        lhs = np.eye(n) + 0.5 * dt * minv[:, None] * c
+
+        def verlet(s, u):
+            z, v = s[:n], s[n:]
+            a0 = acc(z, v, u)
+            z1 = z + dt * v + 0.5 * dt * dt * a0
+            return np.concatenate([z1, np.linalg.solve(lhs, v + 0.5 * dt * (a0 + minv * (-k @ z1 + u)))])
+
+        return verlet
+    if plant.integrator == "legacy":
+        return lambda s, u: s + dt * np.concatenate([s[n:], acc(s[:n], s[n:], u)]) + dt * np.concatenate(
+            [0.5 * dt * u * minv, u * minv])
+    # exact: the zero-order hold of one substep, by the matrix exponential of the augmented system
+    a = np.zeros((3 * n, 3 * n))
+    a[:n, n:2 * n] = np.eye(n)
+    a[n:2 * n, :n], a[n:2 * n, n:2 * n], a[n:2 * n, 2 * n:] = -minv[:, None] * k, -minv[:, None] * c, np.diag(minv)
+    from scipy.linalg import expm
+
+    e = expm(a * dt)
+    return lambda s, u: e[:2 * n, :2 * n] @ s + e[:2 * n, 2 * n:] @ u
+
+
+def linear_model(plant: MSDConfig) -> plants.LinearModel:
+    """The exact map over one agent step in NumPy: the substep's (A_d, B_d) read off by linearity,
+    ``substeps`` of them composed (the engine's :func:`discretize`, on the host)."""
+    n = plant.n_masses
+    sub = numpy_substep(plant)
+    a_d = np.stack([sub(e, np.zeros(n)) for e in np.eye(2 * n)], axis=1)
+    b_d = np.stack([sub(np.zeros(2 * n), e) for e in np.eye(n)], axis=1)
+    g = np.block([[a_d, b_d], [np.zeros((n, 2 * n)), np.eye(n)]])
+    gn = np.linalg.matrix_power(g, plant.substeps)
+    phi, gamma = gn[:2 * n, :2 * n], gn[:2 * n, 2 * n:]
+    w = gamma * np.sqrt(plant.process_noise_var) if plant.process_noise_var > 0 else np.zeros((2 * n, 0))
+    return plants.LinearModel(phi=phi, gamma=gamma, c=np.eye(n, 2 * n),
+                              x0=np.asarray(plant.init_position + plant.init_velocity, float), w_gamma=w,
+                              obs_noise_var=float(plant.obs_noise_var))
 
 
 def build(cfg: MSDConfig, dtype) -> plants.Plant:
