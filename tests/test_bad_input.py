@@ -81,7 +81,7 @@ BAD = [
     (["dtype=float16"], "dtype", "'float16'", "must be one of float64, float32"),
     (["agent.grid_search=random"], "agent.grid_search", "'random'", "must be one of full, stationary"),
     (["agent.efe_form=new"], "agent.efe_form", "'new'", "must be one of paper, legacy"),
-    (["conditions=[coupled,mixed]"], "conditions[1]", "'mixed'", "must be one of constant, coupled, uncoupled, zero"),
+    (["conditions=[coupled,mixed]"], "conditions[1]", "'mixed'", "uncoupled, zero (the presets in configs/condition/)"),
     (["conditions=[coupled,coupled]"], "conditions", "['coupled', 'coupled']", "must not repeat a condition"),
     (["mc.progress=loud"], "mc.progress", "'loud'", "must be one of auto, bar, log, off"),
     # conditions, controllers, the plant's inputs and outputs

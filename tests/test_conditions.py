@@ -138,7 +138,7 @@ def test_a_condition_from_a_file_or_inline_needs_no_python(tmp_path):
 
 
 @pytest.mark.parametrize("overrides,field,allowed", [
-    (["conditions=[coupled,mixed]"], "conditions[1]", "must be one of constant, coupled, uncoupled, zero"),
+    (["conditions=[coupled,mixed]"], "conditions[1]", "cautious, cautious_uncoupled, constant, coupled, explore"),
     (["conditions=[zero,zero]"], "conditions", "must not repeat a condition"),
     (["conditions=[]"], "conditions", "must name at least one condition"),
     (["stats.reference=zero"], "stats.reference", "must be one of the conditions: coupled, uncoupled"),
@@ -175,3 +175,29 @@ def test_a_declared_info_is_what_the_step_returns(name):
     _, u, info = jax.eval_shape(ctrl.step, ctrl.params, state, y0, None)
     assert ctrl.info is not None and info._asdict() == ctrl.info
     assert u.shape == (2,)
+
+
+def test_the_dual_control_family_are_the_same_agents_with_other_terms():
+    cfg = load_config(["conditions=[coupled,qcr,qcr_uncoupled,cautious,cautious_uncoupled,explore,explore_uncoupled]"])
+    terms = {name: cfg.settings(name).efe_terms.names() for name in cfg.condition_names}
+    assert terms == {
+        "coupled": ("goal", "variance", "info_gain", "control_prior"),
+        "qcr": ("goal", "control_prior"), "qcr_uncoupled": ("goal", "control_prior"),
+        "cautious": ("goal", "variance", "control_prior"), "cautious_uncoupled": ("goal", "variance", "control_prior"),
+        "explore": ("info_gain", "control_prior"), "explore_uncoupled": ("info_gain", "control_prior"),
+    }
+    assert [cfg.settings(n).coupled for n in cfg.condition_names] == [True, True, False, True, False, True, False]
+    assert all(cfg.settings(n).eta == cfg.agent.eta for n in cfg.condition_names)  # the rest from the agent section
+
+
+@pytest.mark.slow
+def test_the_dual_control_family_runs_on_the_same_noise():
+    cfg = load_config([*FOUR, "conditions=[coupled,qcr,cautious,explore]"])
+    res = montecarlo.run(cfg)
+    first = res["coupled"].kept.y[:, 0]
+    for name, r in res.items():
+        np.testing.assert_array_equal(r.kept.y[:, 0], first, err_msg=name)
+        assert r.summaries["finite"].all() and "mean_surprise" in r.summaries
+    # the EFE terms change the controls: the four conditions choose differently
+    us = [res[n].kept.u for n in ("coupled", "qcr", "cautious", "explore")]
+    assert all(not np.array_equal(us[0], u) for u in us[1:])

@@ -1,0 +1,6 @@
+# Pure exploration: the same Bayesian ARX agents (coupled) choosing u by the information gain and
+# the control prior only (no goal): how much the epistemic term alone moves the plant.
+controller: arx_efe
+settings:
+  coupled: true
+  efe_terms: {goal: false, variance: false, info_gain: true, control_prior: true}
