@@ -9,7 +9,8 @@ steps, 120 substeps, both conditions on common noise):
   per condition, timed from outside (the target: under 5 s on 2 cores);
 * the plain per-episode NumPy loop of :mod:`carx_jax.numpy_loop` on a few episodes, and the ratio;
 * float32 against float64: speed and the largest change in the summary statistics;
-* cost against the number of steps; the peak resident memory.
+* cost against the number of steps; each condition preset alone (``--conditions``); the peak
+  resident memory.
 
 Writes ``bench.json`` and ``bench.png`` into ``--out`` (default ``results/bench``).
 """
@@ -133,6 +134,26 @@ def _summary_means(results) -> dict[str, float]:
     return out
 
 
+def time_conditions(names, episodes: int = 5000) -> list[dict]:
+    """Each condition preset alone on the paper's plant: first call and warm episodes/s (``--conditions``)."""
+    rows = []
+    for name in names:
+        cfg = dataclasses.replace(_cfg(episodes), conditions=(name,))
+        clear_compiled()
+        t0 = time.perf_counter()
+        montecarlo.run(cfg)
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        montecarlo.run(cfg)
+        warm = time.perf_counter() - t0
+        controller = cfg.conditions[0].controller
+        rows.append({"condition": name, "controller": controller, "episodes": episodes, "first_call_s": first,
+                     "warm_s": warm, "episodes_per_s": episodes / warm})
+        print(f"  {name:>20} ({controller}): first call {first:6.2f} s, warm {warm:6.3f} s, "
+              f"{episodes / warm:10,.0f} episodes/s", flush=True)
+    return rows
+
+
 def float32_drift(episodes: int) -> dict:
     t64 = time_engine(episodes, dtype="float64")
     t32 = time_engine(episodes, dtype="float32")
@@ -232,6 +253,9 @@ def main(argv=None) -> int:
         "--memory-episodes", type=int, default=0,
         help="also run this many episodes per condition in a new process and report its peak memory",
     )
+    parser.add_argument("--conditions", default="all",
+                        help="condition presets to time one by one (comma separated, 'all' or 'none'; default all)")
+    parser.add_argument("--condition-episodes", type=int, default=5000, help="episodes of each timed condition")
     parser.add_argument("--only-drift", action="store_true",
                         help="only the float32 drift over 90, 1000 and 10000 steps (writes drift.json)")
     args = parser.parse_args(argv)
@@ -285,6 +309,11 @@ def main(argv=None) -> int:
         r.pop("results")
         steps_rows.append(r)
     bench["steps"] = steps_rows
+    if args.conditions != "none":
+        from carx_jax.conditions import preset_names
+
+        names = preset_names() if args.conditions == "all" else [c.strip() for c in args.conditions.split(",")]
+        bench["conditions"] = time_conditions(names, 500 if args.quick else args.condition_episodes)
     bench["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if args.memory_episodes:
         bench["memory_run"] = memory_run(args.memory_episodes)
