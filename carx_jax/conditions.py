@@ -13,7 +13,10 @@ A controller with a base section in the run's config (``arx_efe``: ``agent``)
 takes the preset's settings over that section, so ``agent.eta=1e-2`` reaches
 every ARX-EFE condition; the others take theirs over the controller's defaults.
 ``conditions`` lists preset names, paths of preset files, or inline mappings
-``{name, controller, settings}``.
+``{name, controller, settings}``. A mapping may instead start from a preset,
+``{name: pid, preset: pid_chain3}``: the preset (a name or a path) under another
+name, its settings updated by the mapping's ``settings`` if any, so that one
+table row keeps its name across plants whose tuned presets differ.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from typing import Any, Callable
 from carx_jax import controllers
 from carx_jax.checks import ConfigError
 
-PRESET_KEYS = ("name", "controller", "settings")
+PRESET_KEYS = ("name", "controller", "settings", "preset")
 
 
 def config_dir() -> str:
@@ -101,6 +104,18 @@ def from_mapping(data: Any, where: str) -> ConditionConfig:
     if unknown:
         raise ConfigError(f"{where}.{unknown[0]}", data[unknown[0]],
                           f"unknown key; allowed keys in a condition: {', '.join(PRESET_KEYS)}")
+    if "preset" in data:
+        if "controller" in data:
+            raise ConfigError(f"{where}.controller", data["controller"],
+                              "must be left out when the condition starts from a preset (the preset names it)")
+        if not isinstance(data["preset"], str):
+            raise ConfigError(f"{where}.preset", data["preset"], "must be a preset name or the path of a .yaml preset")
+        base = resolve(data["preset"], f"{where}.preset")
+        settings = data.get("settings") or {}
+        if not isinstance(settings, Mapping):
+            raise ConfigError(f"{where}.settings", settings, "must be a mapping of the controller's settings")
+        return ConditionConfig(name=data.get("name", base.name), controller=base.controller,
+                               settings=_merge(dict(base.settings), settings))
     if "controller" not in data:
         raise ConfigError(where, dict(data), "needs a controller (one of " + ", ".join(controllers.names()) + ")")
     if "name" not in data:

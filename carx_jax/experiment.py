@@ -4,12 +4,14 @@ Files written to ``outdir`` (docs/configuration.md, "Output files"; :func:`carx_
   * ``summary.json``: the typed :class:`~carx_jax.summary.Summary` (config, per condition and
     agent the statistics with 95% CIs, per-step curves, the reference paired against every
     other condition); the same bytes for the same config; ``summary.md``, the same as tables;
+  * ``standings.json`` and ``standings.md`` (two conditions or more): every condition's task
+    score, final error and effort, paired against the reference (:mod:`carx_jax.standings`);
   * ``run_info.json``: wall and compile times, versions, device, precision, execution settings;
   * ``trajectories.npz``: the kept episodes' per-step fields as ``<condition>/<field>``
     (kept, steps, width), plus ``time`` (steps,) in seconds;
   * ``episodes.npz``: every episode's metrics as ``<condition>/<metric>``;
   * figures: one kept episode in the paper's layout, the Monte Carlo bands over time and
-    the paired differences;
+    the paired differences, and ``standings.<fmt>``;
   * ``mc_config.json`` and ``chunks/``: the resumable state (see :mod:`carx_jax.engine.runfolder`).
 
 This module is what the CLI talks to: it also holds the checks the CLI runs before
@@ -29,7 +31,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from carx_jax import io, montecarlo, plots, stats
+from carx_jax import io, montecarlo, plots, standings, stats
 from carx_jax.config import ExperimentConfig
 from carx_jax.engine import runfolder
 from carx_jax.engine.process import enable_compile_cache, split_host_devices
@@ -131,6 +133,13 @@ def write_outputs(cfg: ExperimentConfig, outdir: pathlib.Path, results, summary:
     summary.save(outdir / "summary.json")
     with io.atomic_path(outdir / "summary.md") as tmp:
         tmp.write_text(stats.summary_markdown(summary, title=f"carx-jax: {cfg.episodes} episodes per condition"))
+    if len(results) > 1:
+        table = standings.standings({c: r.summaries for c, r in results.items()}, summary.reference, summary.task,
+                                    {c: r.controller for c, r in results.items()})
+        io.write_json(outdir / "standings.json", standings.to_json(table, summary.reference))
+        with io.atomic_path(outdir / "standings.md") as tmp:
+            tmp.write_text(standings.markdown(table, summary.reference,
+                                              title=f"Standings: {cfg.episodes} episodes per condition"))
     if cfg.output.trajectories:
         arrays = {f"{c}/{f}": v for c, r in results.items() for f, v in r.kept.items()}
         arrays["time"] = cfg.signals.step_seconds * np.arange(1, cfg.steps + 1)
@@ -143,6 +152,8 @@ def write_outputs(cfg: ExperimentConfig, outdir: pathlib.Path, results, summary:
         plots.paper_figures({c: r.kept for c, r in results.items()}, task=summary.task,
                             episode=cfg.output.figure_episode, **common)
         plots.mc_band_figures(summary, **common)
+        if len(results) > 1:
+            plots.standings_figure(table, summary.reference, outdir, fmt=cfg.output.figure_format)
         ref = summary.reference
         others = {c: r.summaries for c, r in results.items() if c != ref}
         if others:

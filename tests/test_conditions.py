@@ -152,6 +152,10 @@ def test_a_condition_from_a_file_or_inline_needs_no_python(tmp_path):
     (["conditions=[{name:x,controller:arx_efe,settings:{eta:-1.0}}]"], "agent.eta (condition x)", "must be >= 0"),
     (["conditions=[{name:x,controller:arx_efe,settings:{colour:1}}]"], "agent.colour (condition x)", "unknown key"),
     (["conditions=[{name:x,control:zero}]"], "conditions[0].control", "unknown key; allowed keys in a condition"),
+    (["conditions=[{name:x,preset:nope}]"], "conditions[0].preset", "(the presets in configs/condition/)"),
+    (["conditions=[{name:x,preset:zero,controller:zero}]"], "conditions[0].controller",
+     "must be left out when the condition starts from a preset"),
+    (["conditions=[{name:x,preset:[zero]}]"], "conditions[0].preset", "must be a preset name or the path"),
 ])
 def test_bad_conditions_fail_in_one_line_naming_what_is_allowed(overrides, field, allowed):
     with pytest.raises(ConfigError) as info:
@@ -201,3 +205,14 @@ def test_the_dual_control_family_runs_on_the_same_noise():
     # the EFE terms change the controls: the four conditions choose differently
     us = [res[n].kept.u for n in ("coupled", "qcr", "cautious", "explore")]
     assert all(not np.array_equal(us[0], u) for u in us[1:])
+
+
+def test_a_preset_under_another_name_is_that_preset_with_its_settings_updated():
+    """``{name, preset, settings}``: one table row keeps its name across plants whose presets differ."""
+    cfg = load_config(["conditions=[coupled,{name:loose,preset:uncoupled,settings:{eta:0.5}},{preset:zero}]"])
+    assert cfg.condition_names == ("coupled", "loose", "zero")
+    loose = cfg.condition("loose")
+    assert loose.controller == "arx_efe" and dict(loose.settings) == {"coupled": False, "eta": 0.5}
+    assert cfg.settings("loose").coupled is False and cfg.settings("loose").eta == 0.5
+    assert cfg.settings("loose").goal_var == cfg.settings("coupled").goal_var  # the rest from the agent section
+    assert cfg.condition("zero").controller == "zero"

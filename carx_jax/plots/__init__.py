@@ -6,6 +6,8 @@
   with 95% bands from a :class:`~carx_jax.summary.Summary`.
 * :func:`paired_difference_figures` (:mod:`~carx_jax.plots.paired`): per-episode
   paired differences of every condition against the reference.
+* :func:`standings_figure` (:mod:`~carx_jax.plots.standings`): every condition's
+  task score and share of episodes beating the reference.
 * :func:`condition_colors` and :func:`save_figure` (:mod:`~carx_jax.plots.style`):
   the colours every figure gives the conditions, and atomic saving.
 
@@ -18,6 +20,7 @@ input is checked before anything is written.
 from carx_jax.plots.bands import mc_band_figures
 from carx_jax.plots.episode import paper_figures
 from carx_jax.plots.paired import DEFAULT_METRICS, paired_difference_figures
+from carx_jax.plots.standings import standings_figure
 from carx_jax.plots.style import FORMATS, condition_colors, save_figure
 
 __all__ = [
@@ -28,4 +31,5 @@ __all__ = [
     "paired_difference_figures",
     "paper_figures",
     "save_figure",
+    "standings_figure",
 ]
