@@ -216,3 +216,24 @@ def test_a_preset_under_another_name_is_that_preset_with_its_settings_updated():
     assert cfg.settings("loose").coupled is False and cfg.settings("loose").eta == 0.5
     assert cfg.settings("loose").goal_var == cfg.settings("coupled").goal_var  # the rest from the agent section
     assert cfg.condition("zero").controller == "zero"
+
+
+@pytest.mark.slow
+def test_certainty_equivalence_and_caution_never_move_from_the_exact_zero_start():
+    """qcr (goal and control prior) and cautious (plus the predictive variance) are the plant left alone, bit for bit.
+
+    While every past control is 0 the posterior mean of the control coefficients is exactly 0 and
+    their covariance with the other coefficients exactly 0 (the regressors' control entries are 0),
+    so the goal term is the same for every u, the predictive variance grows with u^2, and the control
+    prior picks u = 0 (the grid holds it exactly); the belief never changes in those coefficients and
+    the agents never act (the turn-off of certainty equivalence and of caution). Only the information
+    gain breaks the tie: the full EFE (coupled) moves.
+    """
+    cfg = load_config([*FOUR, "conditions=[qcr,qcr_uncoupled,cautious,cautious_uncoupled,zero,coupled]",
+                       "mc.keep_trajectories=4"])
+    res = montecarlo.run(cfg)
+    for name in ("qcr", "qcr_uncoupled", "cautious", "cautious_uncoupled"):
+        assert np.all(res[name].kept.u == 0.0), name
+        np.testing.assert_array_equal(res[name].kept.y, res["zero"].kept.y, err_msg=name)
+        np.testing.assert_array_equal(res[name].summaries["mean_goal_nll"], res["zero"].summaries["mean_goal_nll"])
+    assert np.any(res["coupled"].kept.u != 0.0)
