@@ -87,13 +87,21 @@ BAD = [
     # conditions, controllers, the plant's inputs and outputs
     (["conditions=[zero,zero]"], "conditions", "['zero', 'zero']", "must not repeat a condition"),
     (["stats.reference=zero"], "stats.reference", "'zero'", "must be one of the conditions: coupled, uncoupled"),
-    (["conditions=[{name:x,controller:pid}]"], "controller (condition x)", "'pid'",
+    (["conditions=[{name:x,controller:pd}]"], "controller (condition x)", "'pd'",
      "must be one of arx_efe, zero, constant"),
     (["conditions=[{name:x,controller:arx_efe,settings:{eta:-1.0}}]"], "agent.eta (condition x)", "-1.0",
      "must be >= 0"),
     (["conditions=[coupled,constant]", "plant.mass=[1.0]", "plant.damping=[0.1]", "plant.stiffness=[1.0]",
       "plant.init_position=[0.0]", "plant.init_velocity=[0.0]", "agent.goal_mean=[1.0]", "agent.goal_var=[1.0]"],
      "condition constant.u", "[0.0, 1.0]", "must have one entry per plant input (1: force 1) or a single value"),
+    # PID gains: finite, >= 0, one per output or one for all
+    (["conditions=[{name:p,controller:pid,settings:{kp:[nan]}}]"], "kp[0] (condition p)", "nan",
+     "must be a finite number"),
+    (["conditions=[{name:p,controller:pid,settings:{ki:[0.1,inf]}}]"], "ki[1] (condition p)", "inf",
+     "must be a finite number"),
+    (["conditions=[{name:p,controller:pid,settings:{kd:[0.1,-1.0]}}]"], "kd[1] (condition p)", "-1.0", "must be >= 0"),
+    (["conditions=[{name:p,controller:pid,settings:{ki:[0.1,0.2,0.3]}}]"], "condition p.ki", "[0.1, 0.2, 0.3]",
+     "must have one entry per plant output (2) or a single value"),
     (["plant.process_noise_var=-0.1"], "plant.process_noise_var", "-0.1", "must be >= 0"),
     (["output.figure_format=jpg"], "output.figure_format", "'jpg'", "must be one of png, pdf, svg"),
     # syntax
