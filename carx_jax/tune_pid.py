@@ -19,8 +19,14 @@ output:
      gain sets one step (a factor ``2**step``) away along one gain, moves to the best
      if it improves, else halves the step, until the step is below ``min_step``.
 
-``--write`` writes the result into ``configs/condition/pid.yaml`` with the command
-that produced it. Other plants: pass overrides as for ``carx-jax`` (``plant.mass=...``).
+``--write`` writes the result into ``configs/condition/<preset>.yaml`` (``--preset``,
+default ``pid``) with the command that produced it and the settings it was run with
+(a ``# tune_pid:`` JSON line that :func:`recorded_settings` reads back, so that a test
+can rerun it). Other plants: pass overrides as for ``carx-jax``; the shipped presets are
+
+    python -m carx_jax.tune_pid --write                                    # pid: the paper's plant
+    python -m carx_jax.tune_pid --write --preset pid_chain3 plant.mass=[1.0,1.0,1.0] ...  # the 3-mass chain
+    python -m carx_jax.tune_pid --write --preset pid_published experiment=published_code
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ import argparse
 import dataclasses
 import json
 import math
+import shlex
 import sys
 import time
 from collections.abc import Sequence
@@ -47,6 +54,8 @@ SIG_DIGITS = 3
 BOUNDS = {"kp": (1e-2, 1e1), "ki": (1e-3, 1e1), "kd": (1e-2, 1e1)}
 GAINS = tuple(BOUNDS)
 COMMAND = "python -m carx_jax.tune_pid --write"
+PRESET = "pid"
+SETTINGS_TAG = "# tune_pid: "  # the preset's line holding the settings it was tuned with, as JSON
 
 
 class Result(NamedTuple):
@@ -148,21 +157,58 @@ def tune(overrides: Sequence[str] = (), *, episodes: int = EPISODES, samples: in
     return Result(gains, f, random_best, evaluations, rounds, time.perf_counter() - t0, settings)
 
 
-def preset_text(result: Result, command: str = COMMAND) -> str:
-    """configs/condition/pid.yaml for ``result``."""
+def command(preset: str = PRESET, settings: dict | None = None) -> str:
+    """The shell command that reruns the tuning of ``settings`` (a Result's) and writes ``preset``."""
+    s = settings or {}
+    words = [COMMAND]
+    if preset != PRESET:
+        words.append(f"--preset {shlex.quote(preset)}")
+    for option, key, default in (("--episodes", "episodes", EPISODES), ("--samples", "samples", SAMPLES),
+                                 ("--seed", "seed", TUNE_SEED), ("--search-seed", "search_seed", SEARCH_SEED),
+                                 ("--min-step", "min_step", MIN_STEP)):
+        if s.get(key, default) != default:
+            words.append(f"{option} {s[key]!r}")
+    words += [shlex.quote(o) for o in s.get("overrides", ())]
+    return " ".join(words)
+
+
+def recorded_settings(text: str) -> dict:
+    """The keyword arguments of :func:`tune` that a preset written by ``--write`` was tuned with."""
+    for line in text.splitlines():
+        if line.startswith(SETTINGS_TAG):
+            s = json.loads(line[len(SETTINGS_TAG):])
+            return {"overrides": tuple(s["overrides"]), **{k: s[k] for k in
+                                                            ("episodes", "samples", "seed", "search_seed", "min_step")}}
+    raise ValueError(f"no {SETTINGS_TAG.strip()!r} line: not a preset written by tune_pid --write")
+
+
+def preset_text(result: Result, preset: str = PRESET) -> str:
+    """configs/condition/<preset>.yaml for ``result``."""
     s = result.settings
+    plant = "on the plant and goals that the overrides set" if s["overrides"] else "on the paper's plant"
+    recorded = {k: (list(s[k]) if k == "overrides" else s[k])
+                for k in ("overrides", "episodes", "samples", "seed", "search_seed", "min_step")}
     lines = [
         "# One PID per output (derivative on the measurement, anti-windup by clamping, output clipped",
-        "# to the input limits): carx_jax/controllers/pid.py. The gains were tuned on the paper's plant by",
-        f"#   {command}",
+        "# to the input limits): carx_jax/controllers/pid.py.",
+        f"# The gains were tuned {plant}, by",
+        f"#   {command(preset, s)}",
         f"# on {s['episodes']} episodes of seed {s['seed']} (the runs evaluate on seed 0): {s['samples']} random",
         f"# gain sets (search seed {s['search_seed']}), then a compass search; objective: the mean over episodes",
         f"# of the per-episode mean goal NLL summed over the outputs ({result.objective:.6f} at these gains).",
+        SETTINGS_TAG + json.dumps(recorded),
         "controller: pid",
         "settings:",
     ]
     lines += [f"  {name}: [{', '.join(repr(v) for v in result.gains[name])}]" for name in GAINS]
     return "\n".join(lines) + "\n"
+
+
+def preset_path(name: str):
+    """Where ``--write --preset name`` writes: configs/condition/<name>.yaml."""
+    from carx_jax import conditions
+
+    return conditions.preset_dir() / f"{name}.yaml"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -171,25 +217,30 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=EPISODES)
     parser.add_argument("--samples", type=int, default=SAMPLES)
     parser.add_argument("--seed", type=int, default=TUNE_SEED, help="the tuning episodes' seed (not 0)")
-    parser.add_argument("--write", action="store_true", help="write the gains into configs/condition/pid.yaml")
+    parser.add_argument("--search-seed", type=int, default=SEARCH_SEED, help="the random search's generator")
+    parser.add_argument("--min-step", type=float, default=MIN_STEP, help="the compass search's last step (log2)")
+    parser.add_argument("--preset", default=PRESET, help="the preset --write writes: configs/condition/PRESET.yaml")
+    parser.add_argument("--write", action="store_true", help="write the gains into configs/condition/PRESET.yaml")
     args = parser.parse_args(argv)
 
     from carx_jax.engine.process import split_host_devices
 
     split_host_devices()  # as the carx-jax command does (before JAX starts its backend)
-    from carx_jax import conditions
     from carx_jax.checks import ConfigError
 
     try:
+        if not args.preset or not all(c.isalnum() or c in "_-" for c in args.preset):
+            raise ConfigError("--preset", args.preset, "must be a name of letters, digits, '_' or '-'")
         result = tune(args.overrides, episodes=args.episodes, samples=args.samples, seed=args.seed,
+                      search_seed=args.search_seed, min_step=args.min_step,
                       log=lambda msg: print(msg, file=sys.stderr))
     except ConfigError as err:
         print(f"tune_pid: error: {err}", file=sys.stderr)
         return 2
     print(json.dumps({**result._asdict(), "gains": {k: list(v) for k, v in result.gains.items()}}, indent=2))
     if args.write:
-        path = conditions.preset_dir() / "pid.yaml"
-        path.write_text(preset_text(result))
+        path = preset_path(args.preset)
+        path.write_text(preset_text(result, args.preset))
         print(f"wrote {path}", file=sys.stderr)
     return 0
 

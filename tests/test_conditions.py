@@ -148,7 +148,7 @@ def test_a_condition_from_a_file_or_inline_needs_no_python(tmp_path):
      "condition constant.u", "must have one entry per plant input (3"),
     (["conditions=[{name:big,controller:constant,settings:{u:[0.0,2.0]}}]"], "condition big.u[1]",
      "must lie within the limits of force 2, [-1.0, 1.0]"),
-    (["conditions=[{name:x,controller:pid}]"], "controller (condition x)", "must be one of arx_efe, zero, constant"),
+    (["conditions=[{name:x,controller:pd}]"], "controller (condition x)", "must be one of arx_efe, zero, constant"),
     (["conditions=[{name:x,controller:arx_efe,settings:{eta:-1.0}}]"], "agent.eta (condition x)", "must be >= 0"),
     (["conditions=[{name:x,controller:arx_efe,settings:{colour:1}}]"], "agent.colour (condition x)", "unknown key"),
     (["conditions=[{name:x,control:zero}]"], "conditions[0].control", "unknown key; allowed keys in a condition"),

@@ -205,6 +205,52 @@ def test_integral_action_takes_the_error_to_zero(k, kp, ki):
     np.testing.assert_allclose(ki * got["integral"][0, -1], k * 1.0, rtol=0, atol=CLOSED_FORM_TOL)
 
 
+@pytest.mark.parametrize("kp", [0.3, 4.0])  # 4.0 saturates both inputs at the first reading
+def test_the_first_control_is_kp_times_the_error_clipped(kp):
+    """No integral yet (I_0 = 0, and ki = 0) and no derivative at the first reading: u_1 = clip(kp (m* - y_1))."""
+    cfg = pid_config({"kp": [kp], "kd": [3.0]}, obs_noise_var=1e-2)
+    noise = np.random.default_rng(5).standard_normal((3, STEPS + 1, 2))
+    got = episode.rollout_condition(cfg, "pid", noise)
+    raw = kp * (np.asarray(cfg.agent.goal_mean) - got["y"][:, 0])
+    np.testing.assert_allclose(got["u"][:, 0], np.clip(raw, cfg.plant.u_min, cfg.plant.u_max), rtol=0, atol=TOL)
+    assert np.all(np.abs(raw) > 1.0) if kp > 1 else np.all(np.abs(raw) < 1.0)  # clipped, or not, as claimed
+
+
+def _step_through(ctrl, readings):
+    """The controller on a sequence of readings (no plant): u and the integral after each, (steps, outputs)."""
+    state = ctrl.init(ctrl.params, np.asarray(readings[0]))
+    us, integrals = [], []
+    for y in readings:
+        state, u, info = ctrl.step(ctrl.params, state, np.asarray(y), None)
+        us.append(np.asarray(u))
+        integrals.append(np.asarray(info.integral))
+    return np.array(us), np.array(integrals)
+
+
+def test_anti_windup_holds_the_integral_while_saturated_and_releases_it_when_the_error_turns():
+    """Closed forms on held readings (dt = 1, limits +-1, goals (1, 2), kd = 0).
+
+    Output 1 (kp 0.5, ki 0.15) at y = 0, e = 1: I_k = k while 0.5 + 0.15 k <= 1, so the integral stops at 3
+    (u = 0.95, inside the limit) instead of growing by 1 a step. Output 2 (kp 0.5, ki 0.4) at y = 10, e = -8:
+    past the lower limit from the start, so I stays 0 and u = -1. After 20 such readings the error turns
+    (y = (1.1, 1.9)): both integrate again at once, I = (2.9, 0.1), and u = kp e + ki I at that very step;
+    without anti-windup output 1 would carry I = 19.9 and stay at its limit for many steps."""
+    from carx_jax.controllers.pid import PIDConfig, build
+
+    ctrl = build(PIDConfig(kp=(0.5,), ki=(0.15, 0.4), kd=(0.0,)), _ctx((0, 1), 2))
+    readings = [(0.0, 10.0)] * 20 + [(1.1, 1.9)]
+    u, integral = _step_through(ctrl, readings)
+    np.testing.assert_allclose(integral[:3, 0], [1.0, 2.0, 3.0], rtol=0, atol=TOL)
+    np.testing.assert_allclose(integral[3:20], np.broadcast_to([3.0, 0.0], (17, 2)), rtol=0, atol=TOL)
+    np.testing.assert_allclose(u[3:20], np.broadcast_to([0.95, -1.0], (17, 2)), rtol=0, atol=TOL)
+    np.testing.assert_allclose(integral[20], [2.9, 0.1], rtol=0, atol=TOL)
+    np.testing.assert_allclose(u[20], [0.5 * -0.1 + 0.15 * 2.9, 0.5 * 0.1 + 0.4 * 0.1], rtol=0, atol=TOL)
+    # positive control: the same readings through the oracle without anti-windup
+    wound = NumpyPID({"kp": 0.5, "ki": [0.15, 0.4], "kd": 0.0}, (1.0, 2.0), -1.0, 1.0, 1.0, anti_windup=False)
+    last = [wound.step(np.asarray(y, float)) for y in readings][-1]
+    assert last[0][0] == 1.0 and abs(last[2][0] - 19.9) < TOL
+
+
 def test_the_declared_info_is_what_the_step_returns():
     cfg = pid_config(HARD)
     ctrl = controllers.build("pid", cfg.settings("pid"), cfg.context("pid"))
@@ -238,61 +284,119 @@ def test_passive_agents_and_shared_inputs_are_refused():
 # --------------------------------------------------------------------------- the tuning
 
 
-def _committed():
-    cond = conditions.resolve("pid", "test")
-    text = PRESET.read_text()
+# The presets tune_pid wrote, and how many outputs each plant has: the paper's, the 3-mass chain
+# (configs/experiment/baselines_chain3.yaml) and the published code's (experiment=published_code).
+PRESETS = {"pid": 2, "pid_chain3": 3, "pid_published": 2}
+
+
+def _committed(name="pid"):
+    from carx_jax import tune_pid
+
+    cond = conditions.resolve(name, "test")
+    text = (pathlib.Path(conditions.preset_dir()) / f"{name}.yaml").read_text()
     value = float(re.search(r"\(([0-9.]+) at these gains\)", text).group(1))
-    return cond.settings, value, text
+    return cond.settings, value, text, tune_pid.recorded_settings(text)
 
 
-def test_the_preset_holds_the_tuned_gains_and_names_the_command():
-    settings, _, text = _committed()
+@pytest.mark.parametrize("name", PRESETS)
+def test_the_preset_holds_the_tuned_gains_and_names_the_command(name):
     from carx_jax import tune_pid
 
-    assert tune_pid.COMMAND in text and "seed 1" in text
-    assert set(settings) == {"kp", "ki", "kd"} and all(len(v) == 2 for v in settings.values())
-    cfg = carx_jax.load_config(["conditions=[coupled,pid]"])
-    assert cfg.settings("pid") == carx_jax.controllers.entry("pid").settings(**{k: tuple(v) for k, v in
-                                                                                settings.items()})
+    settings, _, text, recorded = _committed(name)
+    assert f"#   {tune_pid.command(name, recorded)}\n" in text and "seed 1 " in text
+    assert recorded["seed"] != 0 and recorded["episodes"] == tune_pid.EPISODES
+    assert set(settings) == {"kp", "ki", "kd"} and all(len(v) == PRESETS[name] for v in settings.values())
+    cfg = tune_pid.base_config(recorded["overrides"])  # the preset builds on the plant it was tuned for
+    assert cfg.signals.n_outputs == PRESETS[name]
+    cfg = dataclasses.replace(cfg, conditions=(conditions.resolve(name, "test"),))
+    assert cfg.settings(name) == controllers.entry("pid").settings(**{k: tuple(v) for k, v in settings.items()})
+    controllers.build("pid", cfg.settings(name), cfg.context(name))
 
 
-def test_the_committed_gains_are_a_local_optimum_of_the_tuning_objective():
+def test_the_chain_and_published_presets_tune_the_plants_of_the_baselines_experiments():
+    """pid_chain3's overrides are exactly baselines_chain3.yaml's plant and goals; pid_published's plant is
+    the published code's (its legacy integrator)."""
+    from carx_jax import tune_pid
+
+    chain = yaml.safe_load((pathlib.Path(conditions.config_dir()) / "experiment" / "baselines_chain3.yaml").read_text())
+    want = {f"{sec}.{k}": v for sec in ("plant", "agent") for k, v in chain[sec].items()}
+    got = {}
+    for o in _committed("pid_chain3")[3]["overrides"]:
+        key, value = o.split("=", 1)
+        got[key] = yaml.safe_load(value)
+    assert got == want
+    published = tune_pid.base_config(_committed("pid_published")[3]["overrides"])
+    assert published.plant.integrator == "legacy" and tune_pid.base_config().plant.integrator != "legacy"
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=() if n == "pid" else pytest.mark.slow) for n in PRESETS])
+def test_the_committed_gains_are_a_local_optimum_of_the_tuning_objective(name):
     """On the tuning episodes (seed 1), the committed gains score what the preset says, and no gain set one
-    final compass step away scores better (where the search stopped)."""
+    final compass step away scores better (where the search stopped). About 5 s each."""
     from carx_jax import tune_pid
 
-    settings, value, _ = _committed()
+    settings, value, _, recorded = _committed(name)
     x = np.log10(np.concatenate([settings[g] for g in tune_pid.GAINS]))
-    eye = np.eye(x.size) * tune_pid.MIN_STEP * np.log10(2.0)
+    eye = np.eye(x.size) * recorded["min_step"] * np.log10(2.0)
     n = len(settings["kp"])
     lo = np.repeat([np.log10(tune_pid.BOUNDS[g][0]) for g in tune_pid.GAINS], n)
     hi = np.repeat([np.log10(tune_pid.BOUNDS[g][1]) for g in tune_pid.GAINS], n)
     cand = np.concatenate([x[None], tune_pid._snap(x + np.concatenate([eye, -eye]), lo, hi)])
-    f = tune_pid.objective(tune_pid.base_config(), cand)
+    cfg = tune_pid.base_config(recorded["overrides"], recorded["episodes"], recorded["seed"])
+    f = tune_pid.objective(cfg, cand)
     assert f[0] == pytest.approx(value, abs=5e-7)
     assert np.all(f[0] <= f[1:])
     assert np.all(np.isfinite(f)) and len(set(f.round(12))) > 2  # the neighbours do differ
 
 
-def test_a_reduced_search_is_deterministic():
+# A reduced search (8 episodes, 24 random gain sets, compass steps down to 2**0.5) and what it gave when the
+# presets were tuned: 12 gain sets per engine call, as in its compass search, so one compiled program serves
+# both stages. The full search takes 30 s to minutes, so it is the slow test at the end.
+REDUCED = {"episodes": 8, "samples": 24, "batch": 12, "min_step": 0.5}
+REDUCED_GAINS = {"kp": (0.164, 0.0788), "ki": (0.00281, 0.21), "kd": (0.222, 1.04)}
+REDUCED_OBJECTIVE = 1.889609899021922
+
+
+def test_a_reduced_search_is_deterministic_and_gives_its_recorded_gains():
     from carx_jax import tune_pid
 
-    # 12 gain sets per engine call, as in the compass search: one compiled program serves both stages
-    kw = {"episodes": 8, "samples": 24, "batch": 12, "min_step": 0.5}
-    a, b = tune_pid.tune(**kw), tune_pid.tune(**kw)
+    a, b = tune_pid.tune(**REDUCED), tune_pid.tune(**REDUCED)
     assert a.gains == b.gains and a.objective == b.objective and a.evaluations == b.evaluations
-    assert a.objective <= a.random_best
+    assert a.gains == REDUCED_GAINS
+    assert a.objective == pytest.approx(REDUCED_OBJECTIVE, rel=0, abs=1e-12)
+    assert a.objective < a.random_best and a.rounds >= 3  # the compass stage moved from the random best
     with pytest.raises(ConfigError, match="^seed = 0: must not be 0"):
         tune_pid.base_config(seed=0)
 
 
-@pytest.mark.slow
-def test_rerunning_the_tuning_gives_the_committed_preset():
-    """The full procedure (about 25 s) gives the committed file, gains and objective, exactly."""
+def test_the_command_line_writes_the_preset_it_names(tmp_path, monkeypatch):
+    """``--write --preset NAME overrides...`` writes configs/condition/NAME.yaml whose header reruns it."""
     from carx_jax import tune_pid
 
-    result = tune_pid.tune()
-    settings, _, text = _committed()
+    monkeypatch.setattr(tune_pid, "preset_path", lambda name: tmp_path / f"{name}.yaml")
+    monkeypatch.setattr("carx_jax.engine.process.split_host_devices", lambda: None)  # JAX runs already
+    argv = ["--write", "--preset", "pid_small", "--episodes", "8", "--samples", "12", "--min-step", "1.0",
+            "plant.obs_noise_var=0.001"]
+    assert tune_pid.main(argv) == 0
+    text = (tmp_path / "pid_small.yaml").read_text()
+    recorded = tune_pid.recorded_settings(text)
+    assert recorded == {"overrides": ("plant.obs_noise_var=0.001",), "episodes": 8, "samples": 12, "seed": 1,
+                        "search_seed": 0, "min_step": 1.0}
+    assert f"#   {tune_pid.COMMAND} --preset pid_small --episodes 8 --samples 12 --min-step 1.0 " \
+           "plant.obs_noise_var=0.001\n" in text
+    assert yaml.safe_load(text)["controller"] == "pid"
+    assert tune_pid.main(["--write", "--preset", "../x", "--episodes", "8"]) == 2  # a preset name, not a path
+    assert not list(tmp_path.parent.glob("x.yaml"))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", PRESETS)
+def test_rerunning_the_tuning_gives_the_committed_preset(name):
+    """The full procedure with the settings the preset records gives the committed file, gains and objective,
+    exactly (on 2 CPU cores: pid 28 s, pid_chain3 64 s, pid_published 32 s)."""
+    from carx_jax import tune_pid
+
+    settings, _, text, recorded = _committed(name)
+    result = tune_pid.tune(**recorded)
     assert {k: list(v) for k, v in result.gains.items()} == settings
-    assert tune_pid.preset_text(result) == text
-    assert yaml.safe_load(text)["settings"] == settings
+    assert tune_pid.preset_text(result, name) == text
