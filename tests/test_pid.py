@@ -329,10 +329,10 @@ def test_the_chain_and_published_presets_tune_the_plants_of_the_baselines_experi
     assert published.plant.integrator == "legacy" and tune_pid.base_config().plant.integrator != "legacy"
 
 
-@pytest.mark.parametrize("name", [pytest.param(n, marks=() if n == "pid" else pytest.mark.slow) for n in PRESETS])
+@pytest.mark.parametrize("name", PRESETS)
 def test_the_committed_gains_are_a_local_optimum_of_the_tuning_objective(name):
     """On the tuning episodes (seed 1), the committed gains score what the preset says, and no gain set one
-    final compass step away scores better (where the search stopped). About 5 s each."""
+    final compass step away scores better (where the search stopped). 2-4 s each."""
     from carx_jax import tune_pid
 
     settings, value, _, recorded = _committed(name)
