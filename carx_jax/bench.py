@@ -31,7 +31,7 @@ import jax
 import numpy as np
 
 import carx_jax
-from carx_jax import io, montecarlo, numpy_loop, stats
+from carx_jax import controllers, io, montecarlo, numpy_loop, stats
 from carx_jax.config import ExperimentConfig
 from carx_jax.engine.process import split_host_devices
 from carx_jax.engine.program import clear_compiled
@@ -134,11 +134,24 @@ def _summary_means(results) -> dict[str, float]:
     return out
 
 
-def time_conditions(names, episodes: int = 5000) -> list[dict]:
-    """Each condition preset alone on the paper's plant: first call and warm episodes/s (``--conditions``)."""
+def time_conditions(names, episodes: int = 5000, skip_unfit: bool = False) -> list[dict]:
+    """Each condition preset alone on the paper's plant: first call and warm episodes/s (``--conditions``).
+
+    With ``skip_unfit`` a preset made for another plant (``pid_chain3``'s three gains) is skipped with a
+    line saying why; otherwise its ConfigError stops the benchmark before anything is timed.
+    """
+    from carx_jax.checks import ConfigError
+
     rows = []
     for name in names:
-        cfg = dataclasses.replace(_cfg(episodes), conditions=(name,))
+        try:
+            cfg = dataclasses.replace(_cfg(episodes), conditions=(name,))
+            controllers.build(cfg.condition(name).controller, cfg.settings(name), cfg.context(name))
+        except ConfigError as err:
+            if not skip_unfit:
+                raise
+            print(f"  {name:>20}: skipped, it does not fit the paper's plant ({err})", flush=True)
+            continue
         clear_compiled()
         t0 = time.perf_counter()
         montecarlo.run(cfg)
@@ -313,7 +326,8 @@ def main(argv=None) -> int:
         from carx_jax.conditions import preset_names
 
         names = preset_names() if args.conditions == "all" else [c.strip() for c in args.conditions.split(",")]
-        bench["conditions"] = time_conditions(names, 500 if args.quick else args.condition_episodes)
+        bench["conditions"] = time_conditions(names, 500 if args.quick else args.condition_episodes,
+                                              skip_unfit=args.conditions == "all")
     bench["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if args.memory_episodes:
         bench["memory_run"] = memory_run(args.memory_episodes)
