@@ -3,8 +3,9 @@
 # the paper's masses, springs and dampers extended by a third, goals (1, 2, 3).
 defaults:
   - baselines
+# pid: the gains tuned on this chain (configs/condition/pid_chain3.yaml), under the name pid.
 conditions: [coupled, uncoupled, qcr, qcr_uncoupled, cautious, cautious_uncoupled, explore, explore_uncoupled,
-             lqg, mpc, pid, zero]
+             lqg, mpc, {name: pid, preset: pid_chain3}, zero]
 plant:
   mass: [1.0, 1.0, 1.0]
   damping: [0.1, 0.1, 0.1]
