@@ -28,6 +28,7 @@ from carx_jax import checks, conditions, controllers, plants
 from carx_jax.checks import UINT32_MAX, ConfigError
 from carx_jax.conditions import ConditionConfig
 from carx_jax.controllers.arx_efe import AgentConfig, EFETerms
+from carx_jax.controllers.lqg import LQGConfig
 from carx_jax.plants.msd import MSDConfig
 
 PlantConfig = MSDConfig  # the default plant's section (kept under its old name)
@@ -98,6 +99,7 @@ class ExperimentConfig:
     conditions: tuple[Any, ...] = ("coupled", "uncoupled")
     plant: Any = field(default_factory=MSDConfig)
     agent: AgentConfig = field(default_factory=AgentConfig)
+    lqg: LQGConfig = field(default_factory=LQGConfig)
     mc: MCConfig = field(default_factory=MCConfig)
     stats: StatsConfig = field(default_factory=StatsConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
@@ -162,11 +164,13 @@ class ExperimentConfig:
                                    where="condition" if name is None else f"condition {name}", plant=self.plant)
 
     def with_condition(self, name: str | ConditionConfig) -> ExperimentConfig:
-        """This config with only the named condition and, for an ARX-EFE one, ``agent`` set to its settings."""
+        """This config with only the named condition and, for a controller with a base section (``agent``
+        for ARX-EFE, ``lqg``), that section set to the condition's settings."""
         cond = self.condition(name)
-        agent = self.settings(name) if controllers.entry(cond.controller).section == "agent" else self.agent
+        section = controllers.entry(cond.controller).section
+        own = {section: self.settings(name)} if section in {f.name for f in dataclasses.fields(self)} else {}
         stats = dataclasses.replace(self.stats, reference=None)
-        return dataclasses.replace(self, conditions=(cond,), agent=agent, stats=stats)
+        return dataclasses.replace(self, conditions=(cond,), stats=stats, **own)
 
 
 def check(cfg: ExperimentConfig) -> ExperimentConfig:
@@ -277,6 +281,7 @@ __all__ = [
     "ConfigError",
     "EFETerms",
     "ExperimentConfig",
+    "LQGConfig",
     "MCConfig",
     "OutputConfig",
     "PlantConfig",

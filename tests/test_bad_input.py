@@ -88,13 +88,17 @@ BAD = [
     (["conditions=[zero,zero]"], "conditions", "['zero', 'zero']", "must not repeat a condition"),
     (["stats.reference=zero"], "stats.reference", "'zero'", "must be one of the conditions: coupled, uncoupled"),
     (["conditions=[{name:x,controller:pid}]"], "controller (condition x)", "'pid'",
-     "must be one of arx_efe, zero, constant"),
+     "must be one of arx_efe, zero, constant, lqg"),
     (["conditions=[{name:x,controller:arx_efe,settings:{eta:-1.0}}]"], "agent.eta (condition x)", "-1.0",
      "must be >= 0"),
     (["conditions=[coupled,constant]", "plant.mass=[1.0]", "plant.damping=[0.1]", "plant.stiffness=[1.0]",
       "plant.init_position=[0.0]", "plant.init_velocity=[0.0]", "agent.goal_mean=[1.0]", "agent.goal_var=[1.0]"],
      "condition constant.u", "[0.0, 1.0]", "must have one entry per plant input (1: force 1) or a single value"),
     (["plant.process_noise_var=-0.1"], "plant.process_noise_var", "-0.1", "must be >= 0"),
+    # the lqg section (the known-model baseline's weights and filter noise)
+    (["lqg.q=-1"], "lqg.q", "-1.0", "must be >= 0"),
+    (["lqg.r=0"], "lqg.r", "0.0", "must be > 0"),
+    (["lqg.process_var=-1"], "lqg.process_var", "-1.0", "must be >= 0"),
     (["output.figure_format=jpg"], "output.figure_format", "'jpg'", "must be one of png, pdf, svg"),
     # syntax
     (["agent.eta=1.0,-1.0"], "agent.eta", "'1.0,-1.0'", "to sweep over values, run with -m"),

@@ -76,7 +76,8 @@ class Entry(NamedTuple):
 
 REGISTRY: dict[str, Entry] = {}
 #: Modules that register the controllers shipped with carx-jax (imported on first use).
-BUILTIN = ("carx_jax.controllers.arx_efe", "carx_jax.controllers.zero", "carx_jax.controllers.constant")
+BUILTIN = ("carx_jax.controllers.arx_efe", "carx_jax.controllers.zero", "carx_jax.controllers.constant",
+           "carx_jax.controllers.lqg")
 
 
 def register(name: str, settings: type, factory: Callable[[Any, Context], Controller],
@@ -92,8 +93,15 @@ def _load_builtins() -> None:
 
 
 def names() -> tuple[str, ...]:
+    """The registered controllers: the shipped ones in ``BUILTIN``'s order, then the others as registered
+    (whatever module happened to be imported first, e.g. ``config`` importing ``lqg`` for its section)."""
     _load_builtins()
-    return tuple(REGISTRY)
+
+    def rank(name: str) -> int:
+        module = getattr(REGISTRY[name].factory, "__module__", None)
+        return BUILTIN.index(module) if module in BUILTIN else len(BUILTIN)
+
+    return tuple(sorted(REGISTRY, key=rank))
 
 
 def entry(name: str, where: str = "controller") -> Entry:
@@ -102,7 +110,7 @@ def entry(name: str, where: str = "controller") -> Entry:
 
     _load_builtins()
     if name not in REGISTRY:
-        raise ConfigError(where, name, f"must be one of {', '.join(REGISTRY)}")
+        raise ConfigError(where, name, f"must be one of {', '.join(names())}")
     return REGISTRY[name]
 
 
