@@ -163,3 +163,22 @@ def test_dataclass_replace_of_the_plant_changes_the_solution():
     a = known_model.lqr(MSDConfig().linear_model(), 1.0, 1e-3)[0]
     b = known_model.lqr(dataclasses.replace(MSDConfig(), mass=(2.0, 1.0)).linear_model(), 1.0, 1e-3)[0]
     assert np.abs(a - b).max() > 1e-3
+
+
+def test_the_steady_predictive_constants_give_the_gaussian_surprise():
+    """predictive_constants once on the host + surprise_of per step = prediction + surprise, and -log N by hand."""
+    rng = np.random.default_rng(11)
+    c = rng.normal(size=(2, 4))
+    a = rng.normal(size=(4, 4))
+    s = a @ a.T
+    var, log_norm, half_precision = known_model.predictive_constants(c, s, 1e-3)
+    by_hand = np.array([c[i] @ s @ c[i] for i in range(2)]) + 1e-3
+    np.testing.assert_allclose(var, by_hand, rtol=1e-13)
+    x, y = rng.normal(size=4), rng.normal(size=2)
+    mean, var_traced = known_model.prediction(jnp.asarray(x), jnp.asarray(c), jnp.asarray(s), jnp.asarray(1e-3))
+    np.testing.assert_allclose(np.asarray(var_traced), var, rtol=1e-13)
+    got = np.asarray(known_model.surprise_of(jnp.asarray(y), mean, jnp.asarray(log_norm), jnp.asarray(half_precision)))
+    want = 0.5 * np.log(2 * np.pi * by_hand) + 0.5 * (y - c @ x) ** 2 / by_hand
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(known_model.surprise(jnp.asarray(y), mean, jnp.asarray(var))), want,
+                               rtol=1e-12)

@@ -157,9 +157,25 @@ def prediction(x_pred: Array, c: Array, s: Array, obs_var: Array) -> tuple[Array
     return linalg.matvec(c, x_pred), var + obs_var
 
 
+def predictive_constants(c, s, obs_var: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Host float64: the steady predictive variance per output, diag(c S c') + obs_var, with the
+    two constants of its Gaussian surprise, 0.5 log(2 pi var) and 0.5 / var (see :func:`surprise_of`):
+    with a steady-state filter they never change, so a controller computes them once."""
+    c, s = np.asarray(c, np.float64), np.asarray(s, np.float64)
+    var = np.einsum("ij,jk,ik->i", c, s, c) + float(obs_var)
+    with np.errstate(divide="ignore"):
+        return var, 0.5 * np.log(2.0 * np.pi * var), 0.5 / var
+
+
+def surprise_of(y: Array, pred_mean: Array, log_norm: Array, half_precision: Array) -> Array:
+    """-log N(y; pred_mean, var) from the constants of :func:`predictive_constants` (no log per step)."""
+    return log_norm + half_precision * jnp.square(y - pred_mean)
+
+
 def surprise(y: Array, pred_mean: Array, pred_var: Array) -> Array:
     """-log N(y; pred_mean, pred_var), per output."""
     return 0.5 * jnp.log(2.0 * jnp.pi * pred_var) + 0.5 * (y - pred_mean) ** 2 / pred_var
 
 
-__all__ = ["SET_POINT_RTOL", "SetPoint", "correct", "kalman", "lqr", "predict", "prediction", "set_point", "surprise"]
+__all__ = ["SET_POINT_RTOL", "SetPoint", "correct", "kalman", "lqr", "predict", "prediction", "predictive_constants", "set_point",
+           "surprise", "surprise_of"]

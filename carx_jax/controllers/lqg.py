@@ -13,7 +13,8 @@ host (:mod:`carx_jax.controllers.known_model`):
 
 Per step, with the state carrying the prior mean x_pred (x0 at the start)::
 
-    pred_mean, pred_var = c x_pred, diag(c S c') + obs_var   (the prediction of y_k)
+    pred_mean, pred_var = c x_pred, diag(c S c') + obs_var   (the prediction of y_k; its variance and
+                                                            surprise constants are computed once)
     x_hat = x_pred + L (y_k - c x_pred)                     (correct)
     u_k = clip(u_ss - K (x_hat - x_ss), u_min, u_max)
     x_pred' = phi x_hat + gamma u_k                         (predict, with the clipped control)
@@ -71,11 +72,11 @@ class Params(NamedTuple):
     c: Array  # (outputs, states)
     x0: Array  # (states,) the known initial state
     gain: Array  # (states, outputs) Kalman L
-    cov: Array  # (states, states) steady prior covariance S
-    obs_var: Array  # ()
+    pred_var: Array  # (outputs,) the steady predictive variance diag(c S c') + obs_var
+    log_norm: Array  # (outputs,) 0.5 log(2 pi pred_var)
+    half_precision: Array  # (outputs,) 0.5 / pred_var
     k: Array  # (inputs, states) LQR gain
-    x_ss: Array  # (states,)
-    u_ss: Array  # (inputs,)
+    u_offset: Array  # (inputs,) u_ss + K x_ss
     u_min: Array  # (inputs,)
     u_max: Array  # (inputs,)
 
@@ -97,12 +98,13 @@ def init(params: Params, y0: Array) -> State:
 
 
 def step(params: Params, state: State, y: Array, key=None) -> tuple[State, Array, Info]:
-    mean, var = known_model.prediction(state.x_pred, params.c, params.cov, params.obs_var)
-    x_hat = known_model.correct(state.x_pred, y, params.gain, params.c)
-    u = params.u_ss - linalg.matvec(params.k, x_hat - params.x_ss)
+    mean = linalg.matvec(params.c, state.x_pred)
+    x_hat = state.x_pred + linalg.matvec(params.gain, y - mean)  # correct
+    u = params.u_offset - linalg.matvec(params.k, x_hat)  # u_ss - K (x_hat - x_ss)
     u = jnp.clip(u, params.u_min, params.u_max)
     x_pred = known_model.predict(x_hat, u, params.phi, params.gamma)
-    return State(x_pred=x_pred), u, Info(pred_mean=mean, pred_var=var, surprise=known_model.surprise(y, mean, var))
+    surprise = known_model.surprise_of(y, mean, params.log_norm, params.half_precision)
+    return State(x_pred=x_pred), u, Info(pred_mean=mean, pred_var=params.pred_var, surprise=surprise)
 
 
 def build(settings: LQGConfig, ctx: controllers.Context) -> controllers.Controller:
@@ -124,8 +126,10 @@ def build(settings: LQGConfig, ctx: controllers.Context) -> controllers.Controll
     gain, cov = known_model.kalman(model, settings.process_var)
     dtype = np.dtype(ctx.dtype)
     arr = lambda a: np.asarray(a, dtype)  # noqa: E731 - host arrays: a config check runs nothing on a device
+    var, log_norm, half_precision = known_model.predictive_constants(model.c, cov, model.obs_noise_var)
     params = Params(phi=arr(model.phi), gamma=arr(model.gamma), c=arr(model.c), x0=arr(model.x0), gain=arr(gain),
-                    cov=arr(cov), obs_var=arr(model.obs_noise_var), k=arr(k), x_ss=arr(sp.x_ss), u_ss=arr(sp.u_ss),
+                    pred_var=arr(var), log_norm=arr(log_norm), half_precision=arr(half_precision), k=arr(k),
+                    u_offset=arr(sp.u_ss + k @ sp.x_ss),
                     u_min=arr(sig.u_min), u_max=arr(sig.u_max))
     field = jax.ShapeDtypeStruct((n_out,), dtype)
     return controllers.Controller(name=NAME, init=init, step=step, params=params,
