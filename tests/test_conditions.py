@@ -182,15 +182,18 @@ def test_a_declared_info_is_what_the_step_returns(name):
 
 
 def test_the_dual_control_family_are_the_same_agents_with_other_terms():
-    cfg = load_config(["conditions=[coupled,qcr,qcr_uncoupled,cautious,cautious_uncoupled,explore,explore_uncoupled]"])
+    cfg = load_config(["conditions=[coupled,qcr,qcr_uncoupled,cautious,cautious_uncoupled,explore,explore_uncoupled,"
+                       "probing,probing_uncoupled]"])
     terms = {name: cfg.settings(name).efe_terms.names() for name in cfg.condition_names}
     assert terms == {
         "coupled": ("goal", "variance", "info_gain", "control_prior"),
         "qcr": ("goal", "control_prior"), "qcr_uncoupled": ("goal", "control_prior"),
         "cautious": ("goal", "variance", "control_prior"), "cautious_uncoupled": ("goal", "variance", "control_prior"),
         "explore": ("info_gain", "control_prior"), "explore_uncoupled": ("info_gain", "control_prior"),
+        "probing": ("goal", "info_gain", "control_prior"), "probing_uncoupled": ("goal", "info_gain", "control_prior"),
     }
-    assert [cfg.settings(n).coupled for n in cfg.condition_names] == [True, True, False, True, False, True, False]
+    assert [cfg.settings(n).coupled for n in cfg.condition_names] == [True, True, False, True, False, True, False,
+                                                                      True, False]
     assert all(cfg.settings(n).eta == cfg.agent.eta for n in cfg.condition_names)  # the rest from the agent section
 
 

@@ -4,7 +4,8 @@
 defaults:
   - baselines
 # pid: the gains tuned on this chain (configs/condition/pid_chain3.yaml), under the name pid.
-conditions: [coupled, uncoupled, qcr, qcr_uncoupled, cautious, cautious_uncoupled, explore, explore_uncoupled,
+conditions: [coupled, uncoupled, qcr, qcr_uncoupled, cautious, cautious_uncoupled, probing, probing_uncoupled,
+             explore, explore_uncoupled,
              lqg, mpc, {name: pid, preset: pid_chain3}, zero]
 plant:
   mass: [1.0, 1.0, 1.0]
