@@ -164,6 +164,12 @@ def time_conditions(names, episodes: int = 5000, skip_unfit: bool = False) -> li
                      "warm_s": warm, "episodes_per_s": episodes / warm})
         print(f"  {name:>20} ({controller}): first call {first:6.2f} s, warm {warm:6.3f} s, "
               f"{episodes / warm:10,.0f} episodes/s", flush=True)
+    ref = next((r for r in rows if r["condition"] == "coupled"), None)
+    if ref is not None:
+        for r in rows:
+            r["throughput_vs_coupled"] = r["episodes_per_s"] / ref["episodes_per_s"]
+        print("  episodes/s against coupled (the paper agent): " + ", ".join(
+            f"{r['condition']} {r['throughput_vs_coupled']:.1f}x" for r in rows), flush=True)
     return rows
 
 
@@ -268,7 +274,9 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--conditions", default="all",
                         help="condition presets to time one by one (comma separated, 'all' or 'none'; default all)")
-    parser.add_argument("--condition-episodes", type=int, default=5000, help="episodes of each timed condition")
+    parser.add_argument("--condition-episodes", type=int, default=20000, help="episodes of each timed condition")
+    parser.add_argument("--only-conditions", action="store_true",
+                        help="only time the condition presets one by one (writes conditions.json)")
     parser.add_argument("--only-drift", action="store_true",
                         help="only the float32 drift over 90, 1000 and 10000 steps (writes drift.json)")
     args = parser.parse_args(argv)
@@ -277,6 +285,19 @@ def main(argv=None) -> int:
         out = pathlib.Path(args.out)
         io.write_json(out / "drift.json", json.loads(json.dumps({"horizons": horizon_drift()})))
         print(f"wrote {out / 'drift.json'}")
+        return 0
+    if args.only_conditions:
+        from carx_jax.conditions import preset_names
+
+        names = preset_names() if args.conditions in ("all", "none") else [c.strip() for c in args.conditions.split(",")]
+        print(f"carx-jax-bench --only-conditions on {jax.devices()[0]} ({os.cpu_count()} cores)", flush=True)
+        rows = time_conditions(names, 500 if args.quick else args.condition_episodes,
+                               skip_unfit=args.conditions in ("all", "none"))
+        out = pathlib.Path(args.out)
+        io.write_json(out / "conditions.json", json.loads(json.dumps(
+            {"device": str(jax.devices()[0]), "cpu_count": os.cpu_count(), "jax": jax.__version__,
+             "conditions": rows})))
+        print(f"wrote {out / 'conditions.json'}")
         return 0
     counts = [1, 100] if args.quick else [int(x) for x in args.episodes.split(",")]
 
