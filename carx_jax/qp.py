@@ -10,26 +10,30 @@ MPC's condensed QP does (``carx_jax.controllers.mpc``). Fixed shapes and no
 Python branch on traced values: :func:`solve` runs under ``vmap`` over episodes
 and inside ``lax.scan``.
 
-The method is the primal-dual active-set strategy of Hintermüller, Ito & Kunisch
-(2002, "The primal-dual active set strategy as a semismooth Newton method", SIAM
-J. Optim. 13(3), Alg. 1 with the box of their sec. 4), written with the gradient
-``lam = H v + g`` as the multiplier (lam >= 0 where v = lo, lam <= 0 where v = hi,
-lam = 0 between). From an iterate ``(v, lam)`` each step guesses the active sets
+The method is Bertsekas' projected Newton method (1982, "Projected Newton methods
+for optimization problems with simple constraints", SIAM J. Control Optim. 20(2);
+*Nonlinear Programming*, 3rd ed., Sec. 3.4). At an iterate ``v`` (in the box) with
+gradient ``grad = H v + g`` and scaled projected-gradient residual
+``res = max |v - clip(v - c grad)|`` (``c = 1 / diag H``; 0 exactly at the solution),
+the eps-active set, eps = min(res, 1e-3 * box width),
 
-    A_lo = {i : v_i - c_i lam_i < lo_i},   A_hi = {i : v_i - c_i lam_i > hi_i},   F = the rest
+    A = {i : v_i <= lo_i + eps and grad_i > 0} U {i : v_i >= hi_i - eps and grad_i < 0},
 
-(``c_i = 1 / H_ii``, the Jacobi scaling, so the guess is a scaled projected-gradient
-step), fixes ``v`` on them to the bound and solves the free block exactly,
+gets the scaled gradient step ``d_A = -c_A grad_A`` and the free rest the Newton step
+``d_F = -H_FF^-1 grad_F`` (one Cholesky solve of the masked matrix ``D_F H D_F + D_A``:
+fixed shape whatever the set). The next iterate is the best point of the projected arc
+``clip(v + alpha d)`` over ``alpha = 1, 1/2, ..., 2^(1 - steps)``, all evaluated at once
+(a matvec each, far cheaper than the solve), kept only if it lowers the objective: the
+method is monotone and converges for any positive definite ``H``. Once the active set
+is identified the full step ``alpha = 1`` lands on the exact minimiser (the objective is
+quadratic), so the loop ends with ``res`` at rounding level. A warm start ``v0`` (the
+shifted previous MPC solution) usually has the right active set: one step, plus the
+residual check. Under ``vmap`` the ``while_loop`` runs until every episode of the batch
+has stopped (at most ``max_iter`` steps); an episode that stopped keeps its answer.
 
-    H_FF v_F = -(g_F + H_FA v_A),
-
-as one Cholesky solve of the masked matrix ``D_F H D_F + D_A`` (fixed shape). It
-stops when a step leaves the active sets unchanged: then ``(v, lam)`` satisfies the
-KKT conditions to rounding, the exact solution (finite termination). A warm start
-``v0`` (the shifted previous MPC solution) gives the first guess; its active sets
-are usually already right, and the solve then takes one step. Under ``vmap`` the
-loop runs until every episode of the batch has stopped (at most ``max_iter``);
-an episode that stopped keeps its answer.
+A plain primal-dual active-set loop (Hintermüller, Ito & Kunisch 2002), cheaper per
+step, was tried first: it cycles on ill-conditioned H (condition 1e4-1e6) and never
+converges there, so the monotone projected arc is what this solver relies on.
 
 Why not a library: qpax (maintained, pure JAX) is a primal-dual interior-point
 method for general ``Gx <= h``: it refactorises a KKT system every iteration, runs
@@ -55,13 +59,13 @@ class BoxQP(NamedTuple):
     """The fixed part of the QP, prepared on the host (NumPy arrays, so a pytree of params)."""
 
     h: Array  # (n, n) symmetric positive definite
-    c: Array  # (n,) 1 / diag(H): the scaling of the active-set guess
+    c: Array  # (n,) 1 / diag(H): the scaling of the gradient step on the active set and of the residual
 
 
 class Solution(NamedTuple):
     v: Array  # (n,) the minimiser, within [lo, hi]
-    iterations: Array  # () int32: active-set steps taken (at least 1)
-    converged: Array  # () bool: the last step left the active sets unchanged (the KKT point)
+    iterations: Array  # () int32: projected Newton steps taken (0 when the start is already the answer)
+    converged: Array  # () bool: stopped by the tolerance (residual or step), not by max_iter
 
 
 def prepare(h, dtype=np.float64) -> BoxQP:
@@ -105,7 +109,7 @@ def _newton_direction(qp: BoxQP, grad: Array, free: Array) -> Array:
 
 
 def solve(qp: BoxQP, g: Array, lo: Array, hi: Array, v0: Array | None = None, max_iter: int = 20,
-          tol: float = 1e-12, steps: int = 16) -> Solution:
+          tol: float = 1e-10, steps: int = 16) -> Solution:
     """min 0.5 v'Hv + g'v on lo <= v <= hi (one problem; ``vmap`` it for a batch).
 
     Args:
@@ -115,7 +119,8 @@ def solve(qp: BoxQP, g: Array, lo: Array, hi: Array, v0: Array | None = None, ma
       v0: (n,) a warm start (e.g. the shifted previous solution), clipped to the box; None
         starts from the box point nearest 0.
       max_iter: the most projected Newton steps (static); each is one Cholesky solve of size n.
-      tol: stop once the scaled projected gradient ``max |v - clip(v - c (Hv + g))|`` is at most this.
+      tol: stop once the scaled projected gradient ``max |v - clip(v - c (Hv + g))|``, or the last
+        step's largest change, is at most ``tol (1 + max |v|)`` (relative to the solution's size).
       steps: step lengths tried per iteration, 1, 1/2, ..., 2^(1 - steps) (static).
 
     Returns:
@@ -139,16 +144,17 @@ def solve(qp: BoxQP, g: Array, lo: Array, hi: Array, v0: Array | None = None, ma
         improved = f[best] < _objective(qp, v, g)
         v_new = jnp.where(improved, trial[best], v)
         grad_new, res_new = measure(v_new)
-        return v_new, grad_new, res_new, k + 1, ~improved
+        moved = jnp.max(jnp.abs(v_new - v))
+        return v_new, grad_new, res_new, k + 1, moved <= tol * (1.0 + jnp.max(jnp.abs(v_new)))
 
     def cond(carry):
-        _, _, res, k, stalled = carry
-        return (res > tol) & (k < max_iter) & ~stalled
+        v, _, res, k, stalled = carry
+        return (res > tol * (1.0 + jnp.max(jnp.abs(v)))) & (k < max_iter) & ~stalled
 
     grad, res = measure(v)
     start = (v, grad, res, jnp.zeros((), jnp.int32), jnp.zeros((), bool))
     v, _, res, k, stalled = jax.lax.while_loop(cond, body, start)
-    return Solution(v=v, iterations=k, converged=(res <= tol) | stalled)
+    return Solution(v=v, iterations=k, converged=(res <= tol * (1.0 + jnp.max(jnp.abs(v)))) | stalled)
 
 
 __all__ = ["BoxQP", "Solution", "prepare", "solve"]
