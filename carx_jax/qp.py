@@ -64,8 +64,8 @@ class BoxQP(NamedTuple):
 
 class Solution(NamedTuple):
     v: Array  # (n,) the minimiser, within [lo, hi]
-    iterations: Array  # () int32: projected Newton steps taken (0 when the start is already the answer)
-    converged: Array  # () bool: stopped by the tolerance (residual or step), not by max_iter
+    held: Array  # () bool: the active-set steps ended on sets that held (v exact, to rounding)
+    converged: Array  # () bool: the scaled projected gradient at v is at most tol (1 + max |v|)
 
 
 def prepare(h, dtype=np.float64) -> BoxQP:
@@ -98,63 +98,105 @@ def _residual(qp: BoxQP, v: Array, grad: Array, lo: Array, hi: Array) -> Array:
     return jnp.max(jnp.abs(v - jnp.clip(v - qp.c * grad, lo, hi)))
 
 
-def _newton_direction(qp: BoxQP, grad: Array, free: Array) -> Array:
-    """-H_FF^-1 grad_F on the free set F, -c grad on the rest: one Cholesky solve of the masked
-    matrix D_F H D_F + D_A (fixed shape whatever the set)."""
+def _spd_solve(m: Array, b: Array) -> Array:
+    """m^-1 b for a symmetric positive definite m, by Gauss-Jordan elimination without pivoting
+    (stable for such m: every pivot is a Schur complement's diagonal, > 0).
+
+    Spelled out as n whole-matrix elementwise updates rather than LAPACK: under ``vmap`` each is
+    one vector operation over the batch, the same bits whatever the batch size (see
+    :mod:`carx_jax.linalg`), and a LAPACK call (Cholesky or LU) in the engine's program sharded
+    over two host devices hung it (measured with jax 0.10.2).
+    """
+    n = m.shape[0]
+    a = jnp.concatenate([m, b[:, None]], axis=1)  # (n, n + 1)
+    for k in range(n):
+        row = a[k] / a[k, k]
+        a = a - a[:, k:k + 1] * row[None, :]
+        a = a.at[k].set(row)
+    return a[:, n]
+
+
+def _masked_solve(qp: BoxQP, rhs: Array, free: Array) -> Array:
+    """H_FF^-1 rhs_F on the free set F, 0 elsewhere: one solve of the masked matrix
+    D_F H D_F + D_A (fixed shape whatever the set)."""
     f = free.astype(qp.h.dtype)
     m = qp.h * f[:, None] * f[None, :] + jnp.diag(1.0 - f)
-    chol = jnp.linalg.cholesky(m)
-    d_free = jax.scipy.linalg.cho_solve((chol, True), -grad * f)
-    return jnp.where(free, d_free, -qp.c * grad)
+    return _spd_solve(m, rhs * f)
 
 
-def solve(qp: BoxQP, g: Array, lo: Array, hi: Array, v0: Array | None = None, max_iter: int = 20,
-          tol: float = 1e-10, steps: int = 16) -> Solution:
+def _pdas(qp: BoxQP, g: Array, lo: Array, hi: Array, v: Array, warm: bool, iters: int):
+    """``iters`` primal-dual active-set steps: (the last iterate, unclipped; whether its sets held).
+    A step whose sets held is repeated unchanged, so a fixed count costs nothing in accuracy."""
+
+    def sets(v):
+        trial = v - qp.c * (linalg.matvec(qp.h, v) + g)
+        return trial < lo, trial > hi
+
+    def body(_, carry):
+        _, at_lo, at_hi, _ = carry
+        active = at_lo | at_hi
+        fixed = jnp.where(at_lo, lo, jnp.where(at_hi, hi, 0.0))
+        v = fixed + _masked_solve(qp, -(g + linalg.matvec(qp.h, fixed)), ~active)
+        new_lo, new_hi = sets(v)
+        return v, new_lo, new_hi, jnp.all(new_lo == at_lo) & jnp.all(new_hi == at_hi)
+
+    # a warm start's own bounds are the first guess (the shifted last plan's active set)
+    at_lo, at_hi = (v <= lo, v >= hi) if warm else sets(v)
+    v, _, _, held = jax.lax.fori_loop(0, iters, body, (v, at_lo, at_hi, jnp.zeros((), bool)))
+    return v, held
+
+
+def _safeguard(qp: BoxQP, g: Array, lo: Array, hi: Array, v: Array, iters: int, steps: int) -> Array:
+    """``iters`` monotone steps from ``v`` (in the box): the best point of two projected arcs, kept
+    only where it lowers the objective (so a converged ``v`` stays as it is)."""
+    alphas = 0.5 ** jnp.arange(steps, dtype=g.dtype)
+
+    def body(_, v):
+        grad = linalg.matvec(qp.h, v) + g
+        trial = v - qp.c * grad
+        at_lo, at_hi = trial < lo, trial > hi
+        d_fixed = jnp.where(at_lo, lo - v, jnp.where(at_hi, hi - v, 0.0))
+        d = d_fixed + _masked_solve(qp, -(grad + linalg.matvec(qp.h, d_fixed)), ~(at_lo | at_hi))
+        newton = v[None, :] + alphas[:, None] * d[None, :]
+        gradient = v[None, :] - alphas[:, None] * (qp.c * grad)[None, :]
+        arcs = jnp.clip(jnp.concatenate([newton, gradient]), lo, hi)  # (2 steps, n)
+        f = jax.vmap(lambda t: _objective(qp, t, g))(arcs)
+        best = jnp.argmin(f)
+        return jnp.where(f[best] < _objective(qp, v, g), arcs[best], v)
+
+    return jax.lax.fori_loop(0, iters, body, v)
+
+
+def solve(qp: BoxQP, g: Array, lo: Array, hi: Array, v0: Array | None = None, iters: int = 20,
+          safeguard: int = 20, tol: float = 1e-10, steps: int = 16) -> Solution:
     """min 0.5 v'Hv + g'v on lo <= v <= hi (one problem; ``vmap`` it for a batch).
+
+    Fixed step counts, no data-dependent loop: under ``vmap`` a ``while_loop`` would run every
+    episode until the slowest stops anyway, and over sharded host devices its batch-wide stopping
+    test hung the engine (measured), so the cost is set by ``iters + safeguard`` alone.
 
     Args:
       qp: the prepared ``H`` (:func:`prepare`).
       g: (n,) the linear term.
       lo, hi: (n,) the box, lo <= hi.
-      v0: (n,) a warm start (e.g. the shifted previous solution), clipped to the box; None
-        starts from the box point nearest 0.
-      max_iter: the most projected Newton steps (static); each is one Cholesky solve of size n.
-      tol: stop once the scaled projected gradient ``max |v - clip(v - c (Hv + g))|``, or the last
-        step's largest change, is at most ``tol (1 + max |v|)`` (relative to the solution's size).
-      steps: step lengths tried per iteration, 1, 1/2, ..., 2^(1 - steps) (static).
+      v0: (n,) a warm start (e.g. the shifted previous solution), clipped to the box; its bounds
+        are the first active-set guess. None starts from the box point nearest 0.
+      iters: primal-dual active-set steps (static), one Cholesky solve of size n each.
+      safeguard: monotone projected-arc steps after them (static), one Cholesky solve each: where
+        the active-set steps cycled (ill-conditioned H), these converge regardless.
+      tol: ``converged`` when the scaled projected gradient ``max |v - clip(v - c (Hv + g))|`` is at
+        most ``tol (1 + max |v|)`` at the end.
+      steps: step lengths tried on each safeguard arc, 1, 1/2, ..., 2^(1 - steps) (static).
 
     Returns:
-      :class:`Solution`: ``v`` in the box, the steps taken and whether the residual reached ``tol``.
+      :class:`Solution`: ``v`` in the box, whether the active-set steps ended on sets that held
+      (then ``v`` is exact), and whether the residual test passed at the end.
     """
     v = jnp.clip(jnp.zeros_like(g) if v0 is None else v0, lo, hi)
-    alphas = 0.5 ** jnp.arange(steps, dtype=g.dtype)
-
-    def measure(v):
-        grad = linalg.matvec(qp.h, v) + g
-        return grad, _residual(qp, v, grad, lo, hi)
-
-    def body(carry):
-        v, grad, res, k, _ = carry
-        eps = jnp.minimum(res, 1e-3 * jnp.max(hi - lo))  # Bertsekas' eps-active set, shrinking with the residual
-        active = ((v <= lo + eps) & (grad > 0)) | ((v >= hi - eps) & (grad < 0))
-        d = _newton_direction(qp, grad, ~active)
-        trial = jnp.clip(v[None, :] + alphas[:, None] * d[None, :], lo, hi)  # (steps, n): the projected arc
-        f = jax.vmap(lambda t: _objective(qp, t, g))(trial)
-        best = jnp.argmin(f)
-        improved = f[best] < _objective(qp, v, g)
-        v_new = jnp.where(improved, trial[best], v)
-        grad_new, res_new = measure(v_new)
-        moved = jnp.max(jnp.abs(v_new - v))
-        return v_new, grad_new, res_new, k + 1, moved <= tol * (1.0 + jnp.max(jnp.abs(v_new)))
-
-    def cond(carry):
-        v, _, res, k, stalled = carry
-        return (res > tol * (1.0 + jnp.max(jnp.abs(v)))) & (k < max_iter) & ~stalled
-
-    grad, res = measure(v)
-    start = (v, grad, res, jnp.zeros((), jnp.int32), jnp.zeros((), bool))
-    v, _, res, k, stalled = jax.lax.while_loop(cond, body, start)
-    return Solution(v=v, iterations=k, converged=(res <= tol * (1.0 + jnp.max(jnp.abs(v)))) | stalled)
+    w, held = _pdas(qp, g, lo, hi, v, v0 is not None, iters)
+    v = _safeguard(qp, g, lo, hi, jnp.clip(w, lo, hi), safeguard, steps)
+    res = _residual(qp, v, linalg.matvec(qp.h, v) + g, lo, hi)
+    return Solution(v=v, held=held, converged=res <= tol * (1.0 + jnp.max(jnp.abs(v))))
 
 
 __all__ = ["BoxQP", "Solution", "prepare", "solve"]
