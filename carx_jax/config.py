@@ -29,6 +29,7 @@ from carx_jax.checks import UINT32_MAX, ConfigError
 from carx_jax.conditions import ConditionConfig
 from carx_jax.controllers.arx_efe import AgentConfig, EFETerms
 from carx_jax.controllers.lqg import LQGConfig
+from carx_jax.controllers.mpc import MPCConfig
 from carx_jax.plants.msd import MSDConfig
 
 PlantConfig = MSDConfig  # the default plant's section (kept under its old name)
@@ -100,6 +101,7 @@ class ExperimentConfig:
     plant: Any = field(default_factory=MSDConfig)
     agent: AgentConfig = field(default_factory=AgentConfig)
     lqg: LQGConfig = field(default_factory=LQGConfig)
+    mpc: MPCConfig = field(default_factory=MPCConfig)
     mc: MCConfig = field(default_factory=MCConfig)
     stats: StatsConfig = field(default_factory=StatsConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
@@ -283,6 +285,7 @@ __all__ = [
     "ExperimentConfig",
     "LQGConfig",
     "MCConfig",
+    "MPCConfig",
     "OutputConfig",
     "PlantConfig",
     "StatsConfig",

@@ -77,7 +77,7 @@ class Entry(NamedTuple):
 REGISTRY: dict[str, Entry] = {}
 #: Modules that register the controllers shipped with carx-jax (imported on first use).
 BUILTIN = ("carx_jax.controllers.arx_efe", "carx_jax.controllers.zero", "carx_jax.controllers.constant",
-           "carx_jax.controllers.lqg")
+           "carx_jax.controllers.lqg", "carx_jax.controllers.mpc")
 
 
 def register(name: str, settings: type, factory: Callable[[Any, Context], Controller],
