@@ -28,8 +28,8 @@ method is monotone and converges for any positive definite ``H``. Once the activ
 is identified the full step ``alpha = 1`` lands on the exact minimiser (the objective is
 quadratic), so the loop ends with ``res`` at rounding level. A warm start ``v0`` (the
 shifted previous MPC solution) usually has the right active set: one step, plus the
-residual check. Under ``vmap`` the ``while_loop`` runs until every episode of the batch
-has stopped (at most ``max_iter`` steps); an episode that stopped keeps its answer.
+residual check. In :func:`solve` the primal-dual active-set steps (below) come first and this
+monotone loop is the safeguard after them; both run fixed step counts.
 
 A plain primal-dual active-set loop (Hintermüller, Ito & Kunisch 2002), cheaper per
 step, was tried first: it cycles on ill-conditioned H (condition 1e4-1e6) and never

@@ -88,7 +88,7 @@ BAD = [
     (["conditions=[zero,zero]"], "conditions", "['zero', 'zero']", "must not repeat a condition"),
     (["stats.reference=zero"], "stats.reference", "'zero'", "must be one of the conditions: coupled, uncoupled"),
     (["conditions=[{name:x,controller:pid}]"], "controller (condition x)", "'pid'",
-     "must be one of arx_efe, zero, constant, lqg"),
+     "must be one of arx_efe, zero, constant, lqg, mpc"),
     (["conditions=[{name:x,controller:arx_efe,settings:{eta:-1.0}}]"], "agent.eta (condition x)", "-1.0",
      "must be >= 0"),
     (["conditions=[coupled,constant]", "plant.mass=[1.0]", "plant.damping=[0.1]", "plant.stiffness=[1.0]",
@@ -99,6 +99,9 @@ BAD = [
     (["lqg.q=-1"], "lqg.q", "-1.0", "must be >= 0"),
     (["lqg.r=0"], "lqg.r", "0.0", "must be > 0"),
     (["lqg.process_var=-1"], "lqg.process_var", "-1.0", "must be >= 0"),
+    # the mpc section (the horizon and the weights of the constrained known-model baseline)
+    (["mpc.horizon=0"], "mpc.horizon", "0", "must be an integer >= 1"),
+    (["mpc.r=0"], "mpc.r", "0.0", "must be > 0"),
     (["output.figure_format=jpg"], "output.figure_format", "'jpg'", "must be one of png, pdf, svg"),
     # syntax
     (["agent.eta=1.0,-1.0"], "agent.eta", "'1.0,-1.0'", "to sweep over values, run with -m"),

@@ -51,7 +51,7 @@ def oracle(h, g, lo, hi):
     return v
 
 
-solve = jax.jit(qp.solve, static_argnames=("max_iter", "steps"))
+solve = jax.jit(qp.solve, static_argnames=("iters", "safeguard", "steps"))
 
 
 def test_prepare_rejects_what_is_not_positive_definite():
@@ -78,7 +78,7 @@ def test_random_qps_match_the_oracle_cold(seed):
         n = int(rng.choice([1, 3, 8, 20, 30]))  # a few sizes: one compile each
         h, g, lo, hi = random_qp(rng, n, 10 ** rng.uniform(0, 6))
         want = oracle(h, g, lo, hi)
-        got = solve(qp.prepare(h), g, lo, hi, max_iter=60)
+        got = solve(qp.prepare(h), g, lo, hi, iters=30, safeguard=100)
         np.testing.assert_allclose(np.asarray(got.v), want, rtol=0, atol=QP_TOL)
         assert bool(got.converged)
         assert np.all((np.asarray(got.v) >= lo) & (np.asarray(got.v) <= hi))
@@ -96,8 +96,8 @@ def test_no_bound_active_is_the_unconstrained_minimiser():
         got = solve(p, g, lo, hi)  # from the box point nearest 0, maybe on a bound
         np.testing.assert_allclose(np.asarray(got.v), np.linalg.solve(h, -g), rtol=0, atol=1e-9)
         np.testing.assert_allclose(np.asarray(got.v), oracle(h, g, lo, hi), rtol=0, atol=QP_TOL)
-        inside = solve(p, g, lo, hi, v0=0.5 * (lo + hi))  # from inside: one Newton step lands on the answer
-        assert int(inside.iterations) == 1
+        inside = solve(p, g, lo, hi, v0=0.5 * (lo + hi), iters=1, safeguard=0)  # one step, no bound guessed
+        assert bool(inside.held)
         np.testing.assert_allclose(np.asarray(inside.v), np.linalg.solve(h, -g), rtol=0, atol=1e-9)
 
 
@@ -118,17 +118,19 @@ def test_a_warm_start_at_the_answer_or_near_it_needs_fewer_steps_and_gives_the_s
         h, g, lo, hi = random_qp(rng, 20, 1e4)
         p = qp.prepare(h)
         want = oracle(h, g, lo, hi)
-        cold = solve(p, g, lo, hi, max_iter=60)
+        cold = solve(p, g, lo, hi, iters=30, safeguard=100)
         # a nearby problem's answer as the start, as the MPC's shifted plan is
-        warm = solve(p, g * (1 + 1e-3 * rng.standard_normal(g.shape)), lo, hi, max_iter=60)
-        again = solve(p, g, lo, hi, v0=warm.v, max_iter=60)
-        at_answer = solve(p, g, lo, hi, v0=jnp.asarray(want), max_iter=60)
+        warm = solve(p, g * (1 + 1e-3 * rng.standard_normal(g.shape)), lo, hi, iters=30, safeguard=100)
+        again = solve(p, g, lo, hi, v0=warm.v, iters=30, safeguard=100)
+        at_answer = solve(p, g, lo, hi, v0=jnp.asarray(want), iters=30, safeguard=100)
         for s in (cold, again, at_answer):
             np.testing.assert_allclose(np.asarray(s.v), want, rtol=0, atol=QP_TOL)
-        assert int(at_answer.iterations) <= 1
-        cold_steps.append(int(cold.iterations))
-        warm_steps.append(int(again.iterations))
-    assert np.mean(warm_steps) < np.mean(cold_steps)
+        one = solve(p, g, lo, hi, v0=cold.v, iters=1, safeguard=0)  # the answer's own sets hold
+        assert bool(one.held)
+        np.testing.assert_allclose(np.asarray(one.v), want, rtol=0, atol=QP_TOL)
+        cold_steps.append(bool(solve(p, g, lo, hi, iters=2, safeguard=0).held))
+        warm_steps.append(bool(solve(p, g, lo, hi, v0=warm.v, iters=2, safeguard=0).held))
+    assert sum(warm_steps) > sum(cold_steps)  # two active-set steps suffice more often from a warm start
     # a start outside the box is clipped into it first
     h, g, lo, hi = random_qp(rng, 8, 10.0)
     s = solve(qp.prepare(h), g, lo, hi, v0=jnp.full(8, 1e6))
