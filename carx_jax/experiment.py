@@ -136,10 +136,8 @@ def write_outputs(cfg: ExperimentConfig, outdir: pathlib.Path, results, summary:
     if len(results) > 1:
         table = standings.standings({c: r.summaries for c, r in results.items()}, summary.reference, summary.task,
                                     {c: r.controller for c, r in results.items()})
-        io.write_json(outdir / "standings.json", standings.to_json(table, summary.reference))
-        with io.atomic_path(outdir / "standings.md") as tmp:
-            tmp.write_text(standings.markdown(table, summary.reference,
-                                              title=f"Standings: {cfg.episodes} episodes per condition"))
+        standings.write_files(outdir, table, summary.reference, f"Standings: {cfg.episodes} episodes per condition",
+                              cfg.output.figure_format if cfg.output.figures else None)
     if cfg.output.trajectories:
         arrays = {f"{c}/{f}": v for c, r in results.items() for f, v in r.kept.items()}
         arrays["time"] = cfg.signals.step_seconds * np.arange(1, cfg.steps + 1)
@@ -152,8 +150,6 @@ def write_outputs(cfg: ExperimentConfig, outdir: pathlib.Path, results, summary:
         plots.paper_figures({c: r.kept for c, r in results.items()}, task=summary.task,
                             episode=cfg.output.figure_episode, **common)
         plots.mc_band_figures(summary, **common)
-        if len(results) > 1:
-            plots.standings_figure(table, summary.reference, outdir, fmt=cfg.output.figure_format)
         ref = summary.reference
         others = {c: r.summaries for c, r in results.items() if c != ref}
         if others:

@@ -12,8 +12,8 @@ ties it.
 
 Written by every run with two conditions or more as ``standings.json`` and
 ``standings.md``; :func:`standings` also works from ``episodes.npz`` of an old run
-(:func:`from_run_folder`). The per-agent, per-metric tables stay in
-``summary.md``.
+(:func:`from_run_folder`; ``python -m carx_jax.standings DIR ...`` writes its files).
+The per-agent, per-metric tables stay in ``summary.md``.
 """
 
 from __future__ import annotations
@@ -30,7 +30,8 @@ from carx_jax import stats
 from carx_jax.summary import Task
 from carx_jax.tables import escape
 
-__all__ = ["SCORE", "Standing", "from_run_folder", "markdown", "standings", "to_json"]
+__all__ = ["SCORE", "Standing", "from_run_folder", "main", "markdown", "standings", "to_json", "write",
+           "write_files"]
 
 #: What the task score is, in words (the tables' and figures' label).
 SCORE = "goal NLL (sum over outputs)"
@@ -122,7 +123,7 @@ def _share(stat: dict | None) -> str:
 
 
 def _num(x: float | None) -> str:
-    return "n/a" if x is None else f"{x:.3g}"
+    return "n/a" if x is None else f"{x:.4g}"
 
 
 def markdown(rows: Sequence[Standing], reference: str, title: str = "Standings") -> str:
@@ -157,3 +158,48 @@ def from_run_folder(folder: str | os.PathLike) -> tuple[list[Standing], str]:
                for c in summary.conditions}
     controllers = {c: s.controller for c, s in summary.conditions.items()}
     return standings(results, summary.reference, summary.task, controllers), summary.reference
+
+
+def write_files(folder: str | os.PathLike, rows: Sequence[Standing], reference: str, title: str,
+                fmt: str | None = "png") -> list[pathlib.Path]:
+    """Writes ``standings.json``, ``standings.md`` and (``fmt`` not None) ``standings.<fmt>`` into ``folder``."""
+    from carx_jax import io
+    from carx_jax.plots.standings import standings_figure
+
+    folder = pathlib.Path(folder)
+    out = [io.write_json(folder / "standings.json", to_json(rows, reference))]
+    with io.atomic_path(folder / "standings.md") as tmp:
+        tmp.write_text(markdown(rows, reference, title=title))
+    out.append(folder / "standings.md")
+    if fmt is not None:
+        out.append(standings_figure(rows, reference, folder, fmt=fmt))
+    return out
+
+
+def write(folder: str | os.PathLike, fmt: str = "png") -> list[pathlib.Path]:
+    """(Re)writes the standings files of a finished run folder from its ``episodes.npz``."""
+    rows, ref = from_run_folder(folder)
+    return write_files(folder, rows, ref, f"Standings: {rows[0].episodes} episodes per condition", fmt)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m carx_jax.standings DIR ...``: the standings files of finished runs (from episodes.npz)."""
+    import argparse
+    import sys
+
+    parser = argparse.ArgumentParser(prog="python -m carx_jax.standings", description=main.__doc__)
+    parser.add_argument("folders", nargs="+", help="finished run folders (with summary.json and episodes.npz)")
+    parser.add_argument("--format", default="png", choices=("png", "pdf", "svg"), help="the figure's format")
+    args = parser.parse_args(argv)
+    for folder in args.folders:
+        try:
+            for path in write(folder, args.format):
+                print(f"wrote {path}")
+        except (OSError, ValueError, KeyError) as err:
+            print(f"python -m carx_jax.standings: error: {folder}: {err}", file=sys.stderr)
+            return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -107,3 +107,18 @@ def test_a_run_writes_its_standings_and_they_reload_from_the_folder(tmp_path):
     rows, ref = standings.from_run_folder(tmp_path)
     assert ref == "coupled" and standings.to_json(rows, ref) == data
     assert "| zero | zero |" in (tmp_path / "standings.md").read_text()
+
+
+def test_the_command_rewrites_a_folders_standings_and_refuses_a_bad_folder(tmp_path, capsys):
+    from carx_jax import load_config
+    from carx_jax.experiment import run
+
+    cfg = load_config(["episodes=16", "steps=10", "conditions=[coupled,zero]", "output.figures=false"])
+    run(cfg, tmp_path)
+    before = (tmp_path / "standings.json").read_bytes()
+    (tmp_path / "standings.md").unlink()
+    assert standings.main([str(tmp_path)]) == 0
+    assert (tmp_path / "standings.json").read_bytes() == before
+    assert (tmp_path / "standings.md").is_file() and (tmp_path / "standings.png").is_file()
+    assert standings.main([str(tmp_path / "missing")]) == 2
+    assert "error" in capsys.readouterr().err
