@@ -7,6 +7,7 @@ import pathlib
 from collections.abc import Sequence
 
 from matplotlib.figure import Figure
+from matplotlib.ticker import FuncFormatter
 
 from carx_jax.plots.style import check_fmt_dpi, condition_colors, prepare_outdir, save_figure
 from carx_jax.standings import SCORE, Standing
@@ -55,6 +56,9 @@ def standings_figure(rows: Sequence[Standing], reference: str, outdir: str | os.
     means = [r.score["mean"] for r in rows if r.score["mean"] is not None]
     if means and min(means) > 0 and max(means) > 10 * min(means):  # a far-off condition would flatten the rest
         left.set_xscale("log")
+        plain = FuncFormatter(lambda v, _: f"{v:g}")
+        left.xaxis.set_major_formatter(plain)
+        left.xaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if f"{v:g}"[0] in "25" else ""))
     left.set_yticks(list(ys), [r.condition for r in order])
     left.set_xlabel(f"{SCORE}, mean per episode (95% CI)")
     right.set_xlabel(f"share of episodes beating {reference} (95% CI)")
