@@ -1,0 +1,2 @@
+- experiment=baselines
+- mc.progress=log

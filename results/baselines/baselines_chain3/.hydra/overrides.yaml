@@ -1,0 +1,2 @@
+- experiment=baselines_chain3
+- mc.progress=log

@@ -1,0 +1,101 @@
+seed: 0
+episodes: 10000
+steps: 90
+dtype: float64
+conditions:
+- coupled
+- uncoupled
+- qcr
+- qcr_uncoupled
+- cautious
+- cautious_uncoupled
+- probing
+- probing_uncoupled
+- explore
+- explore_uncoupled
+- lqg
+- mpc
+- name: pid
+  preset: pid_published
+- zero
+- name: constant
+  preset: constant
+  settings:
+    u:
+    - 0.000125
+    - 0.49988
+lqg:
+  q: 1.0
+  r: 0.001
+  process_var: 1.0e-06
+mpc:
+  horizon: 10
+  q: 1.0
+  r: 0.001
+  process_var: 1.0e-06
+  qp_iters: 10
+  qp_safeguard: 2
+mc:
+  chunk_size: 1000
+  keep_trajectories: 16
+  progress: log
+  log_every_s: 10.0
+  vectorize_sweep: false
+  shard: true
+  compile_cache: auto
+stats:
+  settle_tol: 0.1
+  reference: null
+output:
+  figures: true
+  figure_episode: 0
+  figure_format: png
+  trajectories: true
+  episode_stats: true
+plant:
+  name: msd_chain
+  integrator: legacy
+  mass:
+  - 1.0
+  - 1.0
+  damping:
+  - 0.1
+  - 0.1
+  stiffness:
+  - 1.0
+  - 1.0
+  init_position:
+  - 0.0
+  - 0.0
+  init_velocity:
+  - 0.0
+  - 0.0
+  dt: 0.01
+  substeps: 120
+  u_min: -1.0
+  u_max: 1.0
+  obs_noise_var: 1.0e-05
+  process_noise_var: 0.0
+agent:
+  coupled: true
+  efe_form: legacy
+  memory_y: 2
+  memory_u: 2
+  memory_other_y: 2
+  alpha0: 2.0
+  beta0: 3.0
+  lambda0: 1.0
+  eta: 0.001
+  goal_mean:
+  - 1.0
+  - 2.0
+  goal_var:
+  - 1.0
+  - 1.0
+  n_grid: 999
+  grid_search: stationary
+  efe_terms:
+    goal: true
+    variance: true
+    info_gain: true
+    control_prior: true

@@ -1,0 +1,2 @@
+- experiment=baselines_published
+- mc.progress=log
