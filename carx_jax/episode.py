@@ -104,20 +104,35 @@ def batched_functions(plant: plants.Plant, controller: controllers.Controller, c
 
 
 def scan_steps(fns: EpisodeFunctions, pp, constants, cp, goal: Goal, carry: Carry, noise: Array, w, keys,
-               tally: Callable | None = None, acc: Any = None, extra: Callable | None = None):
+               tally: Callable | None = None, acc: Any = None, extra: Callable | None = None,
+               last: Callable | None = None):
     """Run the steps of (a batch of) episodes: ``noise`` (steps, ...) holds the noise of
     readings 2..T+1, ``w`` and ``keys`` the per-step disturbances and keys (or None).
     With ``tally``, ``acc = tally(acc, step)`` is carried along (per-episode totals); with
     ``extra``, ``extra(step)`` is recorded beside each step. Returns ``(carry, acc, steps)``
-    with the Step fields (and ``(Step, extra)`` with ``extra``) stacked over time first."""
+    with the Step fields (and ``(Step, extra)`` with ``extra``) stacked over time first.
+
+    With ``last`` only ``extra(step)`` is stacked over time (what a long batch must not
+    write out at every step is left out) and ``last(step)`` of the final step is returned
+    too: ``(carry, acc, extras, last)``."""
 
     def body(c, xs):
-        episode, a = c
+        episode, a, kept = c
         episode, out = fns.step(pp, constants, cp, goal, episode, *xs)
-        return (episode, a if tally is None else tally(a, out)), out if extra is None else (out, extra(out))
+        a = a if tally is None else tally(a, out)
+        if last is not None:
+            return (episode, a, last(out)), extra(out)
+        return (episode, a, kept), out if extra is None else (out, extra(out))
 
-    (carry, acc), steps = jax.lax.scan(body, (carry, acc), (noise, w, keys))
-    return carry, acc, steps
+    if last is None:
+        (carry, acc, _), steps = jax.lax.scan(body, (carry, acc, None), (noise, w, keys))
+        return carry, acc, steps
+    shapes = jax.eval_shape(lambda c: last(fns.step(pp, constants, cp, goal, c, noise[0],
+                                                     None if w is None else w[0],
+                                                     None if keys is None else keys[0])[1]), carry)
+    start = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    (carry, acc, final), steps = jax.lax.scan(body, (carry, acc, start), (noise, w, keys))
+    return carry, acc, steps, final
 
 
 # --------------------------------------------------------------------------- noise

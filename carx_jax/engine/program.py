@@ -48,7 +48,7 @@ class ChunkOutput(NamedTuple):
     final_u: Any  # (lanes, inputs) the last controls
     records: Any  # (steps, lanes, K): each step's per-step fields and their squares (for the fold)
     valid: Any  # (lanes,) bool: a real episode that stayed finite
-    kept: Step  # (steps, lanes, ...): every lane's trajectories, left on the device unless episodes are kept
+    kept: Step  # (steps, keep lanes, ...): the first lanes' trajectories (the episodes a chunk may keep)
 
 
 class Programs(NamedTuple):
@@ -84,12 +84,16 @@ def _run_fn(plant: plants.Plant, group: Group, steps: int, keep: int, mesh=None)
         carry = fns.start(pp, cp, obs[0])
         lanes_n = episodes * n_cond
         start = tl.tally_start(lanes_n, sig.n_outputs, sig.n_inputs, group.info, summary, obs.dtype)
-        _, tallies, (out, records) = scan_steps(fns, pp, constants, cp, goal, carry, obs[1:], w, keys,
-                                                lambda t, o: tally_step(t, o, goal.mean, settle_tol), start,
-                                                extra=lambda o: tl.record(o, fields))
+        # Only what is needed leaves the scan at every step: the records and the lanes a chunk may keep
+        # (the first ones); the last true outputs and controls are carried.
+        kept_lanes = lambda o: jax.tree.map(lambda a: a[:keep * n_cond], o)  # noqa: E731
+        _, tallies, (records, kept), (z_last, u_last) = scan_steps(
+            fns, pp, constants, cp, goal, carry, obs[1:], w, keys,
+            lambda t, o: tally_step(t, o, goal.mean, settle_tol), start,
+            extra=lambda o: (tl.record(o, fields), kept_lanes(o)), last=lambda o: (o.z, o.u))
         episode = jnp.arange(lanes_n) // n_cond
         valid = (episode < n_real) & tallies.finite
-        return ChunkOutput(tallies, out.z[-1], out.u[-1], records, valid, out)
+        return ChunkOutput(tallies, z_last, u_last, records, valid, kept)
 
     def fold(acc, records, valid):
         return tl.fold_steps(acc, records, valid, n_cond, mesh=mesh)
@@ -117,7 +121,7 @@ def program_functions(plant: plants.Plant, groups: list[Group], steps: int, dtyp
     lead = [None] * (1 if jobs else 0)
     lane = shard(*lead, "episodes")
     steps_lane = shard(*lead, None, "episodes")
-    out = ChunkOutput(tally=lane, final_z=lane, final_u=lane, records=steps_lane, valid=lane, kept=steps_lane)
+    out = ChunkOutput(tally=lane, final_z=lane, final_u=lane, records=steps_lane, valid=lane, kept=shard())
     return Programs(
         prepare=jax.jit(prepare, out_shardings=shard()),  # replicated
         noise=jax.jit(noise, out_shardings=shard(None, "episodes")),
