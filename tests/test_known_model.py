@@ -137,7 +137,7 @@ def test_the_traceable_steps_are_the_numpy_formulas(jit, rng):
 
 def test_the_traceable_steps_keep_float32():
     model = MSDConfig().linear_model()
-    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    f32 = lambda a: jnp.asarray(a, jnp.float32)
     x = known_model.predict(f32(model.x0), f32([0.0, 1.0]), f32(model.phi), f32(model.gamma))
     assert x.dtype == jnp.float32
     mean, var = known_model.prediction(x, f32(model.c), f32(np.eye(4)), jnp.float32(1e-5))

@@ -125,7 +125,7 @@ def build(settings: LQGConfig, ctx: controllers.Context) -> controllers.Controll
     k, _ = known_model.lqr(model, settings.q, settings.r)
     gain, cov = known_model.kalman(model, settings.process_var)
     dtype = np.dtype(ctx.dtype)
-    arr = lambda a: np.asarray(a, dtype)  # noqa: E731 - host arrays: a config check runs nothing on a device
+    arr = lambda a: np.asarray(a, dtype)
     var, log_norm, half_precision = known_model.predictive_constants(model.c, cov, model.obs_noise_var)
     params = Params(phi=arr(model.phi), gamma=arr(model.gamma), c=arr(model.c), x0=arr(model.x0), gain=arr(gain),
                     pred_var=arr(var), log_norm=arr(log_norm), half_precision=arr(half_precision), k=arr(k),
@@ -139,4 +139,4 @@ def build(settings: LQGConfig, ctx: controllers.Context) -> controllers.Controll
 
 controllers.register(NAME, LQGConfig, build, section="lqg")
 
-__all__ = ["Info", "LQGConfig", "NAME", "Params", "State", "UnreachableGoal", "build", "init", "step"]
+__all__ = ["NAME", "Info", "LQGConfig", "Params", "State", "UnreachableGoal", "build", "init", "step"]

@@ -154,7 +154,7 @@ def build(settings: MPCConfig, ctx: controllers.Context) -> controllers.Controll
     h, f = condense(np.asarray(model.phi, np.float64), np.asarray(model.gamma, np.float64), settings.q * c.T @ c,
                     settings.r * np.eye(n_inputs), p_mat, horizon)
     dtype = np.dtype(ctx.dtype)
-    arr = lambda a: np.asarray(a, dtype)  # noqa: E731 - host arrays: a config check runs nothing on a device
+    arr = lambda a: np.asarray(a, dtype)
     u_min, u_max = np.asarray(sig.u_min, np.float64), np.asarray(sig.u_max, np.float64)
     params = Params(phi=arr(model.phi), gamma=arr(model.gamma), c=arr(c), x0=arr(model.x0), gain=arr(gain),
                     cov=arr(cov), obs_var=arr(model.obs_noise_var), x_ss=arr(sp.x_ss), u_ss=arr(sp.u_ss),
@@ -185,4 +185,4 @@ def build(settings: MPCConfig, ctx: controllers.Context) -> controllers.Controll
 
 controllers.register(NAME, MPCConfig, build, section="mpc")
 
-__all__ = ["Info", "MPCConfig", "NAME", "Params", "State", "build", "condense"]
+__all__ = ["NAME", "Info", "MPCConfig", "Params", "State", "build", "condense"]

@@ -9,7 +9,12 @@ from collections.abc import Sequence
 from matplotlib.figure import Figure
 from matplotlib.ticker import FuncFormatter
 
-from carx_jax.plots.style import check_fmt_dpi, condition_colors, prepare_outdir, save_figure
+from carx_jax.plots.style import (
+    check_fmt_dpi,
+    condition_colors,
+    prepare_outdir,
+    save_figure,
+)
 from carx_jax.standings import SCORE, Standing
 
 __all__ = ["standings_figure"]
