@@ -9,7 +9,8 @@ steps, 120 substeps, both conditions on common noise):
   per condition, timed from outside (the target: under 5 s on 2 cores);
 * the plain per-episode NumPy loop of :mod:`carx_jax.numpy_loop` on a few episodes, and the ratio;
 * float32 against float64: speed and the largest change in the summary statistics;
-* cost against the number of steps; the peak resident memory.
+* cost against the number of steps; each condition preset alone (``--conditions``); the peak
+  resident memory.
 
 Writes ``bench.json`` and ``bench.png`` into ``--out`` (default ``results/bench``).
 """
@@ -30,7 +31,7 @@ import jax
 import numpy as np
 
 import carx_jax
-from carx_jax import io, montecarlo, numpy_loop, stats
+from carx_jax import controllers, io, montecarlo, numpy_loop, stats
 from carx_jax.config import ExperimentConfig
 from carx_jax.engine.process import split_host_devices
 from carx_jax.engine.program import clear_compiled
@@ -133,6 +134,45 @@ def _summary_means(results) -> dict[str, float]:
     return out
 
 
+def time_conditions(names, episodes: int = 5000, skip_unfit: bool = False) -> list[dict]:
+    """Each condition preset alone on the paper's plant: first call and warm episodes/s (``--conditions``).
+
+    With ``skip_unfit`` a preset made for another plant (``pid_chain3``'s three gains) is skipped with a
+    line saying why; otherwise its ConfigError stops the benchmark before anything is timed.
+    """
+    from carx_jax.checks import ConfigError
+
+    rows = []
+    for name in names:
+        try:
+            cfg = dataclasses.replace(_cfg(episodes), conditions=(name,))
+            controllers.build(cfg.condition(name).controller, cfg.settings(name), cfg.context(name))
+        except ConfigError as err:
+            if not skip_unfit:
+                raise
+            print(f"  {name:>20}: skipped, it does not fit the paper's plant ({err})", flush=True)
+            continue
+        clear_compiled()
+        t0 = time.perf_counter()
+        montecarlo.run(cfg)
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        montecarlo.run(cfg)
+        warm = time.perf_counter() - t0
+        controller = cfg.conditions[0].controller
+        rows.append({"condition": name, "controller": controller, "episodes": episodes, "first_call_s": first,
+                     "warm_s": warm, "episodes_per_s": episodes / warm})
+        print(f"  {name:>20} ({controller}): first call {first:6.2f} s, warm {warm:6.3f} s, "
+              f"{episodes / warm:10,.0f} episodes/s", flush=True)
+    ref = next((r for r in rows if r["condition"] == "coupled"), None)
+    if ref is not None:
+        for r in rows:
+            r["throughput_vs_coupled"] = r["episodes_per_s"] / ref["episodes_per_s"]
+        print("  episodes/s against coupled (the paper agent): " + ", ".join(
+            f"{r['condition']} {r['throughput_vs_coupled']:.1f}x" for r in rows), flush=True)
+    return rows
+
+
 def float32_drift(episodes: int) -> dict:
     t64 = time_engine(episodes, dtype="float64")
     t32 = time_engine(episodes, dtype="float32")
@@ -232,6 +272,11 @@ def main(argv=None) -> int:
         "--memory-episodes", type=int, default=0,
         help="also run this many episodes per condition in a new process and report its peak memory",
     )
+    parser.add_argument("--conditions", default="all",
+                        help="condition presets to time one by one (comma separated, 'all' or 'none'; default all)")
+    parser.add_argument("--condition-episodes", type=int, default=20000, help="episodes of each timed condition")
+    parser.add_argument("--only-conditions", action="store_true",
+                        help="only time the condition presets one by one (writes conditions.json)")
     parser.add_argument("--only-drift", action="store_true",
                         help="only the float32 drift over 90, 1000 and 10000 steps (writes drift.json)")
     args = parser.parse_args(argv)
@@ -240,6 +285,19 @@ def main(argv=None) -> int:
         out = pathlib.Path(args.out)
         io.write_json(out / "drift.json", json.loads(json.dumps({"horizons": horizon_drift()})))
         print(f"wrote {out / 'drift.json'}")
+        return 0
+    if args.only_conditions:
+        from carx_jax.conditions import preset_names
+
+        names = preset_names() if args.conditions in ("all", "none") else [c.strip() for c in args.conditions.split(",")]
+        print(f"carx-jax-bench --only-conditions on {jax.devices()[0]} ({os.cpu_count()} cores)", flush=True)
+        rows = time_conditions(names, 500 if args.quick else args.condition_episodes,
+                               skip_unfit=args.conditions in ("all", "none"))
+        out = pathlib.Path(args.out)
+        io.write_json(out / "conditions.json", json.loads(json.dumps(
+            {"device": str(jax.devices()[0]), "cpu_count": os.cpu_count(), "jax": jax.__version__,
+             "conditions": rows})))
+        print(f"wrote {out / 'conditions.json'}")
         return 0
     counts = [1, 100] if args.quick else [int(x) for x in args.episodes.split(",")]
 
@@ -285,6 +343,12 @@ def main(argv=None) -> int:
         r.pop("results")
         steps_rows.append(r)
     bench["steps"] = steps_rows
+    if args.conditions != "none":
+        from carx_jax.conditions import preset_names
+
+        names = preset_names() if args.conditions == "all" else [c.strip() for c in args.conditions.split(",")]
+        bench["conditions"] = time_conditions(names, 500 if args.quick else args.condition_episodes,
+                                              skip_unfit=args.conditions == "all")
     bench["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if args.memory_episodes:
         bench["memory_run"] = memory_run(args.memory_episodes)

@@ -138,7 +138,7 @@ def test_a_condition_from_a_file_or_inline_needs_no_python(tmp_path):
 
 
 @pytest.mark.parametrize("overrides,field,allowed", [
-    (["conditions=[coupled,mixed]"], "conditions[1]", "must be one of constant, coupled, uncoupled, zero"),
+    (["conditions=[coupled,mixed]"], "conditions[1]", "cautious, cautious_uncoupled, constant, coupled, explore"),
     (["conditions=[zero,zero]"], "conditions", "must not repeat a condition"),
     (["conditions=[]"], "conditions", "must name at least one condition"),
     (["stats.reference=zero"], "stats.reference", "must be one of the conditions: coupled, uncoupled"),
@@ -148,10 +148,14 @@ def test_a_condition_from_a_file_or_inline_needs_no_python(tmp_path):
      "condition constant.u", "must have one entry per plant input (3"),
     (["conditions=[{name:big,controller:constant,settings:{u:[0.0,2.0]}}]"], "condition big.u[1]",
      "must lie within the limits of force 2, [-1.0, 1.0]"),
-    (["conditions=[{name:x,controller:pid}]"], "controller (condition x)", "must be one of arx_efe, zero, constant"),
+    (["conditions=[{name:x,controller:pd}]"], "controller (condition x)", "must be one of arx_efe, zero, constant"),
     (["conditions=[{name:x,controller:arx_efe,settings:{eta:-1.0}}]"], "agent.eta (condition x)", "must be >= 0"),
     (["conditions=[{name:x,controller:arx_efe,settings:{colour:1}}]"], "agent.colour (condition x)", "unknown key"),
     (["conditions=[{name:x,control:zero}]"], "conditions[0].control", "unknown key; allowed keys in a condition"),
+    (["conditions=[{name:x,preset:nope}]"], "conditions[0].preset", "(the presets in configs/condition/)"),
+    (["conditions=[{name:x,preset:zero,controller:zero}]"], "conditions[0].controller",
+     "must be left out when the condition starts from a preset"),
+    (["conditions=[{name:x,preset:[zero]}]"], "conditions[0].preset", "must be a preset name or the path"),
 ])
 def test_bad_conditions_fail_in_one_line_naming_what_is_allowed(overrides, field, allowed):
     with pytest.raises(ConfigError) as info:
@@ -175,3 +179,64 @@ def test_a_declared_info_is_what_the_step_returns(name):
     _, u, info = jax.eval_shape(ctrl.step, ctrl.params, state, y0, None)
     assert ctrl.info is not None and info._asdict() == ctrl.info
     assert u.shape == (2,)
+
+
+def test_the_dual_control_family_are_the_same_agents_with_other_terms():
+    cfg = load_config(["conditions=[coupled,qcr,qcr_uncoupled,cautious,cautious_uncoupled,explore,explore_uncoupled,"
+                       "probing,probing_uncoupled]"])
+    terms = {name: cfg.settings(name).efe_terms.names() for name in cfg.condition_names}
+    assert terms == {
+        "coupled": ("goal", "variance", "info_gain", "control_prior"),
+        "qcr": ("goal", "control_prior"), "qcr_uncoupled": ("goal", "control_prior"),
+        "cautious": ("goal", "variance", "control_prior"), "cautious_uncoupled": ("goal", "variance", "control_prior"),
+        "explore": ("info_gain", "control_prior"), "explore_uncoupled": ("info_gain", "control_prior"),
+        "probing": ("goal", "info_gain", "control_prior"), "probing_uncoupled": ("goal", "info_gain", "control_prior"),
+    }
+    assert [cfg.settings(n).coupled for n in cfg.condition_names] == [True, True, False, True, False, True, False,
+                                                                      True, False]
+    assert all(cfg.settings(n).eta == cfg.agent.eta for n in cfg.condition_names)  # the rest from the agent section
+
+
+@pytest.mark.slow
+def test_the_dual_control_family_runs_on_the_same_noise():
+    cfg = load_config([*FOUR, "conditions=[coupled,qcr,cautious,explore]"])
+    res = montecarlo.run(cfg)
+    first = res["coupled"].kept.y[:, 0]
+    for name, r in res.items():
+        np.testing.assert_array_equal(r.kept.y[:, 0], first, err_msg=name)
+        assert r.summaries["finite"].all() and "mean_surprise" in r.summaries
+    # the EFE terms change the controls: the four conditions choose differently
+    us = [res[n].kept.u for n in ("coupled", "qcr", "cautious", "explore")]
+    assert all(not np.array_equal(us[0], u) for u in us[1:])
+
+
+def test_a_preset_under_another_name_is_that_preset_with_its_settings_updated():
+    """``{name, preset, settings}``: one table row keeps its name across plants whose presets differ."""
+    cfg = load_config(["conditions=[coupled,{name:loose,preset:uncoupled,settings:{eta:0.5}},{preset:zero}]"])
+    assert cfg.condition_names == ("coupled", "loose", "zero")
+    loose = cfg.condition("loose")
+    assert loose.controller == "arx_efe" and dict(loose.settings) == {"coupled": False, "eta": 0.5}
+    assert cfg.settings("loose").coupled is False and cfg.settings("loose").eta == 0.5
+    assert cfg.settings("loose").goal_var == cfg.settings("coupled").goal_var  # the rest from the agent section
+    assert cfg.condition("zero").controller == "zero"
+
+
+@pytest.mark.slow
+def test_certainty_equivalence_and_caution_never_move_from_the_exact_zero_start():
+    """qcr (goal and control prior) and cautious (plus the predictive variance) are the plant left alone, bit for bit.
+
+    While every past control is 0 the posterior mean of the control coefficients is exactly 0 and
+    their covariance with the other coefficients exactly 0 (the regressors' control entries are 0),
+    so the goal term is the same for every u, the predictive variance grows with u^2, and the control
+    prior picks u = 0 (the grid holds it exactly); the belief never changes in those coefficients and
+    the agents never act (the turn-off of certainty equivalence and of caution). Only the information
+    gain breaks the tie: the full EFE (coupled) moves.
+    """
+    cfg = load_config([*FOUR, "conditions=[qcr,qcr_uncoupled,cautious,cautious_uncoupled,zero,coupled]",
+                       "mc.keep_trajectories=4"])
+    res = montecarlo.run(cfg)
+    for name in ("qcr", "qcr_uncoupled", "cautious", "cautious_uncoupled"):
+        assert np.all(res[name].kept.u == 0.0), name
+        np.testing.assert_array_equal(res[name].kept.y, res["zero"].kept.y, err_msg=name)
+        np.testing.assert_array_equal(res[name].summaries["mean_goal_nll"], res["zero"].summaries["mean_goal_nll"])
+    assert np.any(res["coupled"].kept.u != 0.0)

@@ -44,7 +44,8 @@ class Controller(NamedTuple):
 
 @dataclasses.dataclass(frozen=True)
 class Context:
-    """What a factory may use besides its own settings: the plant's signals, the goal, the run."""
+    """What a factory may use besides its own settings: the plant's signals, the goal, the run, and
+    (for known-model controllers) the plant's config, whose ``linear_model()`` a linear plant has."""
 
     signals: Signals
     goal_mean: tuple[float, ...]
@@ -52,6 +53,19 @@ class Context:
     steps: int
     dtype: str
     where: str = "condition"  # the config path of the settings, for error messages
+    plant: Any = None  # the plant's config section
+
+    def linear_model(self):
+        """The plant's exact linear map over one agent step (:class:`carx_jax.plants.LinearModel`);
+        ConfigError when the plant has none (a known-model controller needs a linear plant)."""
+        from carx_jax.checks import ConfigError
+
+        model = getattr(self.plant, "linear_model", None)
+        if model is None:
+            raise ConfigError(self.where, getattr(self.plant, "name", None),
+                              "needs a linear plant (one with linear_model()): this controller is given the "
+                              "plant's exact map")
+        return model()
 
 
 class Entry(NamedTuple):
@@ -62,7 +76,8 @@ class Entry(NamedTuple):
 
 REGISTRY: dict[str, Entry] = {}
 #: Modules that register the controllers shipped with carx-jax (imported on first use).
-BUILTIN = ("carx_jax.controllers.arx_efe", "carx_jax.controllers.zero", "carx_jax.controllers.constant")
+BUILTIN = ("carx_jax.controllers.arx_efe", "carx_jax.controllers.zero", "carx_jax.controllers.constant",
+           "carx_jax.controllers.pid", "carx_jax.controllers.lqg", "carx_jax.controllers.mpc")
 
 
 def register(name: str, settings: type, factory: Callable[[Any, Context], Controller],
@@ -78,8 +93,15 @@ def _load_builtins() -> None:
 
 
 def names() -> tuple[str, ...]:
+    """The registered controllers: the shipped ones in ``BUILTIN``'s order, then the others as registered
+    (whatever module happened to be imported first, e.g. ``config`` importing ``lqg`` for its section)."""
     _load_builtins()
-    return tuple(REGISTRY)
+
+    def rank(name: str) -> int:
+        module = getattr(REGISTRY[name].factory, "__module__", None)
+        return BUILTIN.index(module) if module in BUILTIN else len(BUILTIN)
+
+    return tuple(sorted(REGISTRY, key=rank))
 
 
 def entry(name: str, where: str = "controller") -> Entry:
@@ -88,7 +110,7 @@ def entry(name: str, where: str = "controller") -> Entry:
 
     _load_builtins()
     if name not in REGISTRY:
-        raise ConfigError(where, name, f"must be one of {', '.join(REGISTRY)}")
+        raise ConfigError(where, name, f"must be one of {', '.join(names())}")
     return REGISTRY[name]
 
 
