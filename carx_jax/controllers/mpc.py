@@ -20,7 +20,8 @@ is the LQR control -K e_0 whenever no limit binds, at any horizon.
 
 Per step, the state carrying the prior mean x_pred (x0 at the start) and the last plan::
 
-    pred_mean, pred_var = c x_pred, diag(c S c') + obs_var   (the prediction of y_k)
+    pred_mean, pred_var = c x_pred, diag(c S c') + obs_var   (the prediction of y_k; the variance and
+                                                            its surprise constants are computed once)
     x_hat = x_pred + L (y_k - c x_pred)                     (correct)
     v = QP(g = F (x_hat - x_ss)), warm-started from the last plan shifted by one step
     u_k = clip(u_ss + v_0, u_min, u_max)                    (already in the box, to rounding)
@@ -83,8 +84,9 @@ class Params(NamedTuple):
     c: Array  # (outputs, states)
     x0: Array  # (states,)
     gain: Array  # (states, outputs) Kalman L
-    cov: Array  # (states, states) steady prior covariance S
-    obs_var: Array  # ()
+    pred_var: Array  # (outputs,) the steady predictive variance diag(c S c') + obs_var
+    log_norm: Array  # (outputs,) 0.5 log(2 pi pred_var)
+    half_precision: Array  # (outputs,) 0.5 / pred_var
     x_ss: Array  # (states,)
     u_ss: Array  # (inputs,)
     u_min: Array  # (inputs,)
@@ -150,6 +152,7 @@ def build(settings: MPCConfig, ctx: controllers.Context) -> controllers.Controll
                       "controller runs on with its controls clipped to the limits", UnreachableGoal, stacklevel=2)
     _, p_mat = known_model.lqr(model, settings.q, settings.r)
     gain, cov = known_model.kalman(model, settings.process_var)
+    var, log_norm, half_precision = known_model.predictive_constants(model.c, cov, model.obs_noise_var)
     c = np.asarray(model.c, np.float64)
     h, f = condense(np.asarray(model.phi, np.float64), np.asarray(model.gamma, np.float64), settings.q * c.T @ c,
                     settings.r * np.eye(n_inputs), p_mat, horizon)
@@ -157,7 +160,8 @@ def build(settings: MPCConfig, ctx: controllers.Context) -> controllers.Controll
     arr = lambda a: np.asarray(a, dtype)
     u_min, u_max = np.asarray(sig.u_min, np.float64), np.asarray(sig.u_max, np.float64)
     params = Params(phi=arr(model.phi), gamma=arr(model.gamma), c=arr(c), x0=arr(model.x0), gain=arr(gain),
-                    cov=arr(cov), obs_var=arr(model.obs_noise_var), x_ss=arr(sp.x_ss), u_ss=arr(sp.u_ss),
+                    pred_var=arr(var), log_norm=arr(log_norm), half_precision=arr(half_precision),
+                    x_ss=arr(sp.x_ss), u_ss=arr(sp.u_ss),
                     u_min=arr(u_min), u_max=arr(u_max), qp=qp.prepare(h, dtype), f=arr(f),
                     lo=arr(np.tile(u_min - sp.u_ss, horizon)), hi=arr(np.tile(u_max - sp.u_ss, horizon)))
     iters, safeguard = settings.qp_iters, settings.qp_safeguard
@@ -167,14 +171,15 @@ def build(settings: MPCConfig, ctx: controllers.Context) -> controllers.Controll
                      plan=jnp.clip(jnp.zeros(params.lo.shape, y0.dtype), params.lo, params.hi))
 
     def step(params: Params, state: State, y: Array, key=None) -> tuple[State, Array, Info]:
-        mean, var = known_model.prediction(state.x_pred, params.c, params.cov, params.obs_var)
-        x_hat = known_model.correct(state.x_pred, y, params.gain, params.c)
+        mean = linalg.matvec(params.c, state.x_pred)  # its variance and surprise constants are computed once
+        x_hat = state.x_pred + linalg.matvec(params.gain, y - mean)  # correct
         g = linalg.matvec(params.f, x_hat - params.x_ss)
         warm = jnp.concatenate([state.plan[n_inputs:], state.plan[-n_inputs:]])  # shifted, last step held
         plan = qp.solve(params.qp, g, params.lo, params.hi, v0=warm, iters=iters, safeguard=safeguard).v
         u = jnp.clip(params.u_ss + plan[:n_inputs], params.u_min, params.u_max)
         x_pred = known_model.predict(x_hat, u, params.phi, params.gamma)
-        info = Info(pred_mean=mean, pred_var=var, surprise=known_model.surprise(y, mean, var))
+        info = Info(pred_mean=mean, pred_var=params.pred_var,
+                    surprise=known_model.surprise_of(y, mean, params.log_norm, params.half_precision))
         return State(x_pred=x_pred, plan=plan), u, info
 
     field = jax.ShapeDtypeStruct((n_out,), dtype)
