@@ -31,7 +31,8 @@ set point::
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import warnings
+from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
@@ -177,5 +178,31 @@ def surprise(y: Array, pred_mean: Array, pred_var: Array) -> Array:
     return 0.5 * jnp.log(2.0 * jnp.pi * pred_var) + 0.5 * (y - pred_mean) ** 2 / pred_var
 
 
-__all__ = ["SET_POINT_RTOL", "SetPoint", "correct", "kalman", "lqr", "predict", "prediction", "predictive_constants", "set_point",
+
+class UnreachableGoal(UserWarning):
+    """No steady state of the plant holds the goal within the input limits; the controls are clipped."""
+
+
+def checked_set_point(ctx: Any, process_var: float, section: str, name: str) -> tuple[LinearModel, SetPoint]:
+    """What lqg and mpc check before solving anything: the plant's map (``ctx.linear_model()``), one goal
+    per output, a filter that can predict (``process_var`` > 0 when the readings are noise-free), and the
+    set point, with an :class:`UnreachableGoal` warning (and the controls clipped) when no steady state
+    within the limits holds the goal. ``ctx`` is the :class:`carx_jax.controllers.Context`."""
+    from carx_jax import checks
+
+    model = ctx.linear_model()
+    sig = ctx.signals
+    n_out = sig.n_outputs
+    checks.length("agent.goal_mean", ctx.goal_mean, n_out, f"agent ({n_out}, one per plant output)")
+    if model.obs_noise_var == 0 and process_var == 0:
+        raise checks.ConfigError(f"{section}.process_var ({ctx.where})", process_var,
+                                 "must be > 0 when plant.obs_noise_var is 0 (else every reading's predictive "
+                                 "variance is 0 and its surprise infinite)")
+    sp = set_point(model, ctx.goal_mean, sig.u_min, sig.u_max)
+    if not sp.reachable:
+        warnings.warn(f"{ctx.where}: the goal {list(ctx.goal_mean)} is not reachable: {sp.why}; the {name} "
+                      "controller runs on with its controls clipped to the limits", UnreachableGoal, stacklevel=3)
+    return model, sp
+
+__all__ = ["SET_POINT_RTOL", "SetPoint", "UnreachableGoal", "checked_set_point", "correct", "kalman", "lqr", "predict", "prediction", "predictive_constants", "set_point",
            "surprise", "surprise_of"]

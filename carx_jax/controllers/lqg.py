@@ -27,7 +27,6 @@ goes on with the controls clipped.
 from __future__ import annotations
 
 import dataclasses
-import warnings
 from typing import NamedTuple
 
 import jax
@@ -41,8 +40,7 @@ from carx_jax.types import Array
 NAME = "lqg"
 
 
-class UnreachableGoal(UserWarning):
-    """No steady state of the plant holds the goal within the input limits; the controls are clipped."""
+UnreachableGoal = known_model.UnreachableGoal  # where it was first defined
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,19 +107,10 @@ def step(params: Params, state: State, y: Array, key=None) -> tuple[State, Array
 
 def build(settings: LQGConfig, ctx: controllers.Context) -> controllers.Controller:
     """The controller of ``settings`` for the plant of ``ctx`` (its exact linear map)."""
-    model = ctx.linear_model()
+    model, sp = known_model.checked_set_point(ctx, settings.process_var, "lqg", NAME)
     sig = ctx.signals
-    n_states, n_inputs = np.shape(model.gamma)
     n_out = sig.n_outputs
-    checks.length("agent.goal_mean", ctx.goal_mean, n_out, f"agent ({n_out}, one per plant output)")
-    if model.obs_noise_var == 0 and settings.process_var == 0:
-        raise checks.ConfigError(f"lqg.process_var ({ctx.where})", settings.process_var,
-                                 "must be > 0 when plant.obs_noise_var is 0 (else every reading's predictive "
-                                 "variance is 0 and its surprise infinite)")
-    sp = known_model.set_point(model, ctx.goal_mean, sig.u_min, sig.u_max)
-    if not sp.reachable:
-        warnings.warn(f"{ctx.where}: the goal {list(ctx.goal_mean)} is not reachable: {sp.why}; the {NAME} "
-                      "controller runs on with its controls clipped to the limits", UnreachableGoal, stacklevel=2)
+    n_states, n_inputs = np.shape(model.gamma)
     k, _ = known_model.lqr(model, settings.q, settings.r)
     gain, cov = known_model.kalman(model, settings.process_var)
     dtype = np.dtype(ctx.dtype)

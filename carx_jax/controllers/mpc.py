@@ -29,13 +29,12 @@ Per step, the state carrying the prior mean x_pred (x0 at the start) and the las
 
 The QP is :func:`carx_jax.qp.solve` (projected Newton; see there why not a library).
 A goal no steady state within the limits reaches gives lqg's
-:class:`~carx_jax.controllers.lqg.UnreachableGoal` warning, and the run goes on.
+:class:`~carx_jax.controllers.known_model.UnreachableGoal` warning, and the run goes on.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import warnings
 from typing import NamedTuple
 
 import jax
@@ -44,7 +43,6 @@ import numpy as np
 
 from carx_jax import checks, controllers, linalg, qp
 from carx_jax.controllers import known_model
-from carx_jax.controllers.lqg import UnreachableGoal
 from carx_jax.types import Array
 
 NAME = "mpc"
@@ -136,20 +134,11 @@ def condense(phi, gamma, q_mat, r_mat, p_mat, horizon: int) -> tuple[np.ndarray,
 
 def build(settings: MPCConfig, ctx: controllers.Context) -> controllers.Controller:
     """The controller of ``settings`` for the plant of ``ctx`` (its exact linear map)."""
-    model = ctx.linear_model()
+    model, sp = known_model.checked_set_point(ctx, settings.process_var, "mpc", NAME)
     sig = ctx.signals
-    n_states, n_inputs = np.shape(model.gamma)
     n_out = sig.n_outputs
+    n_states, n_inputs = np.shape(model.gamma)
     horizon = settings.horizon
-    checks.length("agent.goal_mean", ctx.goal_mean, n_out, f"agent ({n_out}, one per plant output)")
-    if model.obs_noise_var == 0 and settings.process_var == 0:
-        raise checks.ConfigError(f"mpc.process_var ({ctx.where})", settings.process_var,
-                                 "must be > 0 when plant.obs_noise_var is 0 (else every reading's predictive "
-                                 "variance is 0 and its surprise infinite)")
-    sp = known_model.set_point(model, ctx.goal_mean, sig.u_min, sig.u_max)
-    if not sp.reachable:
-        warnings.warn(f"{ctx.where}: the goal {list(ctx.goal_mean)} is not reachable: {sp.why}; the {NAME} "
-                      "controller runs on with its controls clipped to the limits", UnreachableGoal, stacklevel=2)
     _, p_mat = known_model.lqr(model, settings.q, settings.r)
     gain, cov = known_model.kalman(model, settings.process_var)
     var, log_norm, half_precision = known_model.predictive_constants(model.c, cov, model.obs_noise_var)
