@@ -1,57 +1,58 @@
-"""A batched box-constrained convex QP solver in pure JAX: the primal-dual active-set method.
+"""A batched box-constrained convex QP solver in pure JAX: the dual active-set method.
 
 Solves::
 
     min_v 0.5 v' H v + g' v   subject to   lo <= v <= hi
 
 for a symmetric positive definite ``H`` fixed per run (prepared once on the host,
-:func:`prepare`) and a ``g``, ``lo``, ``hi`` that change every call, as the linear
-MPC's condensed QP does (``carx_jax.controllers.mpc``). Fixed shapes and no
-Python branch on traced values: :func:`solve` runs under ``vmap`` over episodes
-and inside ``lax.scan``.
+:func:`prepare`, which also inverts it) and a ``g``, ``lo``, ``hi`` that change every
+call, as the linear MPC's condensed QP does (``carx_jax.controllers.mpc``).
 
-The method is Bertsekas' projected Newton method (1982, "Projected Newton methods
-for optimization problems with simple constraints", SIAM J. Control Optim. 20(2);
-*Nonlinear Programming*, 3rd ed., Sec. 3.4). At an iterate ``v`` (in the box) with
-gradient ``grad = H v + g`` and scaled projected-gradient residual
-``res = max |v - clip(v - c grad)|`` (``c = 1 / diag H``; 0 exactly at the solution),
-the eps-active set, eps = min(res, 1e-3 * box width),
+The method is Goldfarb and Idnani's dual active-set method (1983, "A numerically
+stable dual method for solving strictly convex quadratic programs", Math. Programming
+27), specialised to bounds. It starts at the unconstrained minimiser ``-H^-1 g`` with
+no bound active and, one step at a time, pushes the most violated bound ``j`` onto
+its limit while every active bound stays on its own: the primal point moves along
+``z = W e_j - W_.A (W_AA)^-1 W_Aj`` (``W = H^-1``), the active bounds' multipliers
+change along ``(W_AA)^-1 W_Aj``. A step either lands ``v_j`` on its limit (``j``
+joins the active set) or first brings an active bound's multiplier to zero (that
+bound leaves, and the push on ``j`` goes on). Every multiplier stays >= 0, so when
+no bound is violated the point is the exact minimiser (the KKT conditions hold);
+the method ends after finitely many steps, about as many as the bounds active at
+the solution (4 to 11 on the paper plant's MPC, on 9 000 measured QPs).
 
-    A = {i : v_i <= lo_i + eps and grad_i > 0} U {i : v_i >= hi_i - eps and grad_i < 0},
+``(W_AA)^-1``, padded to n x n with the identity on the free bounds, is kept as a
+sum of the rank-one terms each step adds (one per step: a bound joining or
+leaving changes it by one), never factorised: a step costs a few n x n
+multiply-adds and no solve. Fixed shapes and a fixed step count (``iters``), so
+it runs inside ``lax.scan``; a problem that finishes early stays as it is.
 
-gets the scaled gradient step ``d_A = -c_A grad_A`` and the free rest the Newton step
-``d_F = -H_FF^-1 grad_F`` (one Cholesky solve of the masked matrix ``D_F H D_F + D_A``:
-fixed shape whatever the set). The next iterate is the best point of the projected arc
-``clip(v + alpha d)`` over ``alpha = 1, 1/2, ..., 2^(1 - steps)``, all evaluated at once
-(a matvec each, far cheaper than the solve), kept only if it lowers the objective: the
-method is monotone and converges for any positive definite ``H``. Once the active set
-is identified the full step ``alpha = 1`` lands on the exact minimiser (the objective is
-quadratic), so the loop ends with ``res`` at rounding level. A warm start ``v0`` (the
-shifted previous MPC solution) usually has the right active set: one step, plus the
-residual check. In :func:`solve` the primal-dual active-set steps (below) come first and this
-monotone loop is the safeguard after them; both run fixed step counts.
-
-A plain primal-dual active-set loop (Hintermüller, Ito & Kunisch 2002), cheaper per
-step, was tried first: it cycles on ill-conditioned H (condition 1e4-1e6) and never
-converges there, so the monotone projected arc is what this solver relies on.
+**Layout.** Under ``vmap`` (the engine's episodes) :func:`solve` runs the whole batch
+with the episodes on the *last* axis (a ``custom_vmap`` rule), so that every
+multiply-add is one vector operation across episodes (5x faster than the same code
+vmapped with the episodes first, measured). Every episode's numbers are the same
+whatever the batch and the device count: only elementwise operations, with the
+sums over the small dimensions spelled out (as in :mod:`carx_jax.linalg`; a
+``jnp.sum`` there gave a lone problem other bits than the same one in a batch).
 
 Why not a library: qpax (maintained, pure JAX) is a primal-dual interior-point
-method for general ``Gx <= h``: it refactorises a KKT system every iteration, runs
-10-20 of them and cannot use a warm start, which is where this loop saves most of
-its time; jaxopt (``BoxOSQP``, ``BoxCDQP``) is in maintenance mode, and its ADMM and
-coordinate-descent solvers converge linearly, too slowly for a 1e-6 agreement at
-this problem's conditioning (r = 1e-3 against q = 1) within the speed target.
+method for general ``Gx <= h``: it refactorises a KKT system every iteration and
+runs 10-20 of them; jaxopt (``BoxOSQP``, ``BoxCDQP``) is in maintenance mode, and
+its ADMM and coordinate-descent solvers converge linearly, too slowly for a 1e-6
+agreement at this problem's conditioning (r = 1e-3 against q = 1). The primal-dual
+active-set and projected-Newton solver this module held before needed 8-10
+factorisations per QP on the same problems (measured) and was 4x slower.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from carx_jax import linalg
 from carx_jax.types import Array
 
 
@@ -59,17 +60,18 @@ class BoxQP(NamedTuple):
     """The fixed part of the QP, prepared on the host (NumPy arrays, so a pytree of params)."""
 
     h: Array  # (n, n) symmetric positive definite
-    c: Array  # (n,) 1 / diag(H): the scaling of the gradient step on the active set and of the residual
+    w: Array  # (n, n) its inverse
 
 
 class Solution(NamedTuple):
-    v: Array  # (n,) the minimiser, within [lo, hi]
-    held: Array  # () bool: the active-set steps ended on sets that held (v exact, to rounding)
-    converged: Array  # () bool: the scaled projected gradient at v is at most tol (1 + max |v|)
+    v: Array  # (n,) the minimiser (within [lo, hi] to rounding where converged)
+    converged: Array  # () bool: no bound violated and no push unfinished after the last step
 
 
 def prepare(h, dtype=np.float64) -> BoxQP:
-    """Check ``h`` (square, symmetric, positive definite) and bind it; host NumPy, nothing compiled.
+    """Check ``h`` (square, symmetric, positive definite), invert it in float64 and bind both.
+
+    Host NumPy, nothing compiled.
 
     Raises:
       ValueError: ``h`` is not a symmetric positive definite matrix.
@@ -83,120 +85,146 @@ def prepare(h, dtype=np.float64) -> BoxQP:
         raise ValueError("H must be symmetric")
     h = 0.5 * (h + h.T)
     try:
-        np.linalg.cholesky(h)
+        chol = np.linalg.cholesky(h)
     except np.linalg.LinAlgError:
         raise ValueError("H must be positive definite") from None
-    return BoxQP(h=h.astype(dtype), c=(1.0 / np.diag(h)).astype(dtype))
+    inv_chol = np.linalg.solve(chol, np.eye(len(h)))
+    w = inv_chol.T @ inv_chol
+    return BoxQP(h=h.astype(dtype), w=(0.5 * (w + w.T)).astype(dtype))
 
 
-def _objective(qp: BoxQP, v: Array, g: Array) -> Array:
-    return linalg.dot(v, 0.5 * linalg.matvec(qp.h, v) + g)
+# --------------------------------------------------------------------------- the batch-last kernel
+# Arrays carry the episodes on the last axis: vectors (n, B), the matrix W (n, n) or (n, n, B).
 
 
-def _residual(qp: BoxQP, v: Array, grad: Array, lo: Array, hi: Array) -> Array:
-    """max_i |v_i - clip(v_i - c_i grad_i)|: zero exactly at the solution (scaled projected gradient)."""
-    return jnp.max(jnp.abs(v - jnp.clip(v - qp.c * grad, lo, hi)))
+def _matvec(m: Array, x: Array) -> Array:
+    """m @ x per episode, the sum spelled out: m (n, k) or (n, k, B), x (k, B)."""
+    column = (lambda k: m[:, k, None]) if m.ndim == 2 else (lambda k: m[:, k])
+    acc = column(0) * x[0][None]
+    for k in range(1, m.shape[1]):
+        acc = acc + column(k) * x[k][None]
+    return acc
 
 
-def _spd_solve(m: Array, b: Array) -> Array:
-    """m^-1 b for a symmetric positive definite m, by Gauss-Jordan elimination without pivoting
-    (stable for such m: every pivot is a Schur complement's diagonal, > 0).
-
-    Spelled out as n whole-matrix elementwise updates rather than LAPACK: under ``vmap`` each is
-    one vector operation over the batch, the same bits whatever the batch size (see
-    :mod:`carx_jax.linalg`), and a LAPACK call (Cholesky or LU) in the engine's program sharded
-    over two host devices hung it (measured with jax 0.10.2).
-    """
-    n = m.shape[0]
-    a = jnp.concatenate([m, b[:, None]], axis=1)  # (n, n + 1)
-    for k in range(n):
-        row = a[k] / a[k, k]
-        a = a - a[:, k:k + 1] * row[None, :]
-        a = a.at[k].set(row)
-    return a[:, n]
+def _pick(x: Array, onehot: Array) -> Array:
+    """x[j_b, b] for a one-hot (n, B) mask: a sum of zeros and one value, exact."""
+    return jnp.sum(jnp.where(onehot, x, 0.0), axis=0)
 
 
-def _masked_solve(qp: BoxQP, rhs: Array, free: Array) -> Array:
-    """H_FF^-1 rhs_F on the free set F, 0 elsewhere: one solve of the masked matrix
-    D_F H D_F + D_A (fixed shape whatever the set)."""
-    f = free.astype(qp.h.dtype)
-    m = qp.h * f[:, None] * f[None, :] + jnp.diag(1.0 - f)
-    return _spd_solve(m, rhs * f)
+def _lanes(w: Array, g: Array, lo: Array, hi: Array, iters: int) -> tuple[Array, Array]:
+    """The dual active-set steps for a batch of problems on the last axis: (v (n, B), converged (B,))."""
+    n, lanes = g.shape
+    dt = g.dtype
+    lo, hi = jnp.broadcast_to(lo, (n, lanes)), jnp.broadcast_to(hi, (n, lanes))
+    tol = 64 * jnp.finfo(dt).eps * (1.0 + jnp.maximum(jnp.abs(lo), jnp.abs(hi)))
+    index = jnp.arange(n)[:, None]
+    zeros = jnp.zeros((n, lanes), dt)
+
+    def inverse_times(terms, coef, b):
+        """(W_AA)^-1 b for b (n, B) zero off A, from the rank-one terms (iters, n, B), unused ones 0:
+        sum_k coef_k t_k (t_k . b)."""
+        dots = terms[:, 0] * b[0][None]  # (iters, B): t_k . b, the sum spelled out
+        for q in range(1, n):
+            dots = dots + terms[:, q] * b[q][None]
+        dots = dots * coef
+        acc = terms[0] * dots[0][None]
+        for q in range(1, terms.shape[0]):
+            acc = acc + terms[q] * dots[q][None]
+        return acc
+
+    def step(k, state):
+        v, mu, active, side, terms, coef, pushing, sign, pushed = state
+        excess = jnp.where(active, 0.0, jnp.maximum(v - hi, lo - v)) - tol
+        worst = jnp.argmax(excess, axis=0)  # the most violated bound (lowest index on a tie)
+        busy = pushing >= 0
+        j = jnp.where(busy, pushing, worst)
+        on_j = index == j[None]
+        moving = busy | (_pick(excess, on_j) > 0)  # else this episode is done: nothing changes
+        v_j, hi_j, lo_j = _pick(v, on_j), _pick(hi, on_j), _pick(lo, on_j)
+        sign = jnp.where(busy, sign, jnp.where(v_j > hi_j, 1.0, -1.0))  # +1: push v_j down onto hi
+        limit = jnp.where(sign > 0, hi_j, lo_j)
+        w_j = _matvec(w, on_j.astype(dt))  # W e_j
+        r = jnp.where(active, inverse_times(terms, coef, jnp.where(active, w_j, 0.0)), 0.0)  # (W_AA)^-1 W_Aj
+        z = w_j - _matvec(w, r)  # the primal move per unit push; z_A = 0, z_j > 0
+        z_j = _pick(z, on_j)
+        full = (v_j - limit) * sign / z_j  # the push that lands v_j on its limit
+        fall = sign * side * r  # how fast each active multiplier falls per unit push
+        falling = active & (fall > 0)
+        ratio = jnp.where(falling, mu / jnp.where(falling, fall, 1.0), jnp.inf)
+        i = jnp.argmin(ratio, axis=0)  # the first active multiplier to reach zero
+        partial = jnp.min(ratio, axis=0)
+        joins = moving & (full <= partial)
+        leaves = moving & ~joins
+        t = jnp.where(moving, jnp.where(joins, full, partial), 0.0)
+        on_i = index == i[None]
+        add, drop = on_j & joins[None], on_i & leaves[None]
+        v = jnp.where(add, limit[None], v - (t * sign)[None] * z)
+        mu = jnp.where(add, (pushed + t)[None], jnp.where(drop, 0.0, jnp.where(active, mu - t[None] * fall, mu)))
+        side = jnp.where(add, sign[None], jnp.where(drop, 0.0, side))
+        # the rank-one change of (W_AA)^-1: j joins: (r - e_j)(r - e_j)' / z_j; i leaves: -y y' / y_i
+        # with y = (W_AA)^-1 e_i (and the identity's e_i e_i' on the free bounds, never used)
+        y_col = jnp.where(active, inverse_times(terms, coef, (on_i & active).astype(dt)), 0.0)
+        y_ii = _pick(y_col, on_i)
+        term = jnp.where(joins[None], jnp.where(on_j, -1.0, r), y_col)
+        weight = jnp.where(joins, 1.0 / z_j, jnp.where(leaves, -1.0 / jnp.where(leaves, y_ii, 1.0), 0.0))
+        terms = terms.at[k].set(jnp.where(moving[None], term, 0.0))
+        coef = coef.at[k].set(weight)
+        active = jnp.where(add, True, jnp.where(drop, False, active))
+        pushed = jnp.where(leaves, pushed + t, 0.0)
+        pushing = jnp.where(leaves, j, -1)
+        return v, mu, active, side, terms, coef, pushing, sign, pushed
+
+    state = (-_matvec(w, g), zeros, jnp.zeros((n, lanes), bool), zeros, jnp.zeros((iters, n, lanes), dt),
+             jnp.zeros((iters, lanes), dt), jnp.full((lanes,), -1), jnp.zeros((lanes,), dt), jnp.zeros((lanes,), dt))
+    state = jax.lax.fori_loop(0, iters, step, state)
+    v, _, active, _, _, _, pushing, _, _ = state
+    violated = jnp.where(active, 0.0, jnp.maximum(v - hi, lo - v)) > tol
+    return v, (pushing < 0) & ~jnp.any(violated, axis=0)
 
 
-def _pdas(qp: BoxQP, g: Array, lo: Array, hi: Array, v: Array, warm: bool, iters: int):
-    """``iters`` primal-dual active-set steps: (the last iterate, unclipped; whether its sets held).
-    A step whose sets held is repeated unchanged, so a fixed count costs nothing in accuracy."""
+@functools.lru_cache(maxsize=None)
+def _solver(iters: int):
+    """The solver for ``iters`` steps: one problem as a batch of one, and a batch (under ``vmap``)
+    with the episodes moved to the last axis."""
 
-    def sets(v):
-        trial = v - qp.c * (linalg.matvec(qp.h, v) + g)
-        return trial < lo, trial > hi
+    @jax.custom_batching.custom_vmap
+    def solve_one(w, g, lo, hi):
+        v, ok = _lanes(w, g[:, None], lo[:, None], hi[:, None], iters)
+        return v[:, 0], ok[0]
 
-    def body(_, carry):
-        _, at_lo, at_hi, _ = carry
-        active = at_lo | at_hi
-        fixed = jnp.where(at_lo, lo, jnp.where(at_hi, hi, 0.0))
-        v = fixed + _masked_solve(qp, -(g + linalg.matvec(qp.h, fixed)), ~active)
-        new_lo, new_hi = sets(v)
-        return v, new_lo, new_hi, jnp.all(new_lo == at_lo) & jnp.all(new_hi == at_hi)
+    @solve_one.def_vmap
+    def solve_batch(axis_size, in_batched, w, g, lo, hi):
+        w_b, g_b, lo_b, hi_b = in_batched
+        w = jnp.moveaxis(w, 0, -1) if w_b else w
+        g = jnp.moveaxis(g, 0, -1) if g_b else jnp.broadcast_to(g[:, None], (g.shape[0], axis_size))
+        lo = jnp.moveaxis(lo, 0, -1) if lo_b else lo[:, None]
+        hi = jnp.moveaxis(hi, 0, -1) if hi_b else hi[:, None]
+        v, ok = _lanes(w, g, lo, hi, iters)
+        return (v.T, ok), (True, True)
 
-    # a warm start's own bounds are the first guess (the shifted last plan's active set)
-    at_lo, at_hi = (v <= lo, v >= hi) if warm else sets(v)
-    v, _, _, held = jax.lax.fori_loop(0, iters, body, (v, at_lo, at_hi, jnp.zeros((), bool)))
-    return v, held
-
-
-def _safeguard(qp: BoxQP, g: Array, lo: Array, hi: Array, v: Array, iters: int, steps: int) -> Array:
-    """``iters`` monotone steps from ``v`` (in the box): the best point of two projected arcs, kept
-    only where it lowers the objective (so a converged ``v`` stays as it is)."""
-    alphas = 0.5 ** jnp.arange(steps, dtype=g.dtype)
-
-    def body(_, v):
-        grad = linalg.matvec(qp.h, v) + g
-        trial = v - qp.c * grad
-        at_lo, at_hi = trial < lo, trial > hi
-        d_fixed = jnp.where(at_lo, lo - v, jnp.where(at_hi, hi - v, 0.0))
-        d = d_fixed + _masked_solve(qp, -(grad + linalg.matvec(qp.h, d_fixed)), ~(at_lo | at_hi))
-        newton = v[None, :] + alphas[:, None] * d[None, :]
-        gradient = v[None, :] - alphas[:, None] * (qp.c * grad)[None, :]
-        arcs = jnp.clip(jnp.concatenate([newton, gradient]), lo, hi)  # (2 steps, n)
-        f = jax.vmap(lambda t: _objective(qp, t, g))(arcs)
-        best = jnp.argmin(f)
-        return jnp.where(f[best] < _objective(qp, v, g), arcs[best], v)
-
-    return jax.lax.fori_loop(0, iters, body, v)
+    return solve_one
 
 
-def solve(qp: BoxQP, g: Array, lo: Array, hi: Array, v0: Array | None = None, iters: int = 20,
-          safeguard: int = 20, tol: float = 1e-10, steps: int = 16) -> Solution:
+def solve(qp: BoxQP, g: Array, lo: Array, hi: Array, iters: int = 16) -> Solution:
     """min 0.5 v'Hv + g'v on lo <= v <= hi (one problem; ``vmap`` it for a batch).
 
-    Fixed step counts, no data-dependent loop: under ``vmap`` a ``while_loop`` would run every
-    episode until the slowest stops anyway, and over sharded host devices its batch-wide stopping
-    test hung the engine (measured), so the cost is set by ``iters + safeguard`` alone.
-
     Args:
-      qp: the prepared ``H`` (:func:`prepare`).
+      qp: the prepared ``H`` and its inverse (:func:`prepare`).
       g: (n,) the linear term.
       lo, hi: (n,) the box, lo <= hi.
-      v0: (n,) a warm start (e.g. the shifted previous solution), clipped to the box; its bounds
-        are the first active-set guess. None starts from the box point nearest 0.
-      iters: primal-dual active-set steps (static), one Cholesky solve of size n each.
-      safeguard: monotone projected-arc steps after them (static), one Cholesky solve each: where
-        the active-set steps cycled (ill-conditioned H), these converge regardless.
-      tol: ``converged`` when the scaled projected gradient ``max |v - clip(v - c (Hv + g))|`` is at
-        most ``tol (1 + max |v|)`` at the end.
-      steps: step lengths tried on each safeguard arc, 1, 1/2, ..., 2^(1 - steps) (static).
+      iters: dual active-set steps (static): each adds a bound to the active set or drops one;
+        a problem needs about as many as the bounds active at its solution (plus the drops).
+        The cost grows as ``iters**2`` (every step reads the rank-one terms so far). On the CPU
+        with jax 0.10.2, counts below 16 compiled to code 4-5x slower than 16 itself (measured:
+        XLA seems to unroll short loops), so 16 is both the default and the cheapest.
 
     Returns:
-      :class:`Solution`: ``v`` in the box, whether the active-set steps ended on sets that held
-      (then ``v`` is exact), and whether the residual test passed at the end.
+      :class:`Solution`: ``v`` and whether the steps sufficed (every bound satisfied, to 64 ulp of
+      its size, and the last push finished); where they did, ``v`` is the exact minimiser to
+      rounding.
     """
-    v = jnp.clip(jnp.zeros_like(g) if v0 is None else v0, lo, hi)
-    w, held = _pdas(qp, g, lo, hi, v, v0 is not None, iters)
-    v = _safeguard(qp, g, lo, hi, jnp.clip(w, lo, hi), safeguard, steps)
-    res = _residual(qp, v, linalg.matvec(qp.h, v) + g, lo, hi)
-    return Solution(v=v, held=held, converged=res <= tol * (1.0 + jnp.max(jnp.abs(v))))
+    v, ok = _solver(int(iters))(qp.w, g, lo, hi)
+    return Solution(v=v, converged=ok)
 
 
 __all__ = ["BoxQP", "Solution", "prepare", "solve"]

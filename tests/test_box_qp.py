@@ -51,16 +51,35 @@ def oracle(h, g, lo, hi):
     return v
 
 
-solve = jax.jit(qp.solve, static_argnames=("iters", "safeguard", "steps"))
+solve = jax.jit(qp.solve, static_argnames=("iters",))
 
 
-def test_prepare_rejects_what_is_not_positive_definite():
+def steps_for(n):
+    """Enough dual active-set steps for any of these random problems: every bound may join, and a few leave."""
+    return 3 * n + 4
+
+
+def assert_kkt(h, g, lo, hi, v, tol=1e-7):
+    """Our own optimality check, independent of the oracle: in the box, and the gradient pointing out of it."""
+    scale = (1.0 + np.abs(g).max()) * tol
+    assert np.all(v >= lo - 1e-12) and np.all(v <= hi + 1e-12)
+    grad = h @ v + g
+    at_lo, at_hi = np.isclose(v, lo, rtol=0, atol=1e-10), np.isclose(v, hi, rtol=0, atol=1e-10)
+    assert np.all(np.abs(grad[~at_lo & ~at_hi]) <= scale)
+    assert np.all(grad[at_lo & ~at_hi] >= -scale) and np.all(grad[at_hi & ~at_lo] <= scale)
+
+
+def test_prepare_rejects_what_is_not_positive_definite_and_binds_the_inverse():
     with pytest.raises(ValueError, match="positive definite"):
         qp.prepare(np.diag([1.0, 0.0]))
     with pytest.raises(ValueError, match="symmetric"):
         qp.prepare(np.array([[2.0, 1.0], [0.0, 2.0]]))
     with pytest.raises(ValueError, match="square"):
         qp.prepare(np.ones((2, 3)))
+    h, *_ = random_qp(np.random.default_rng(0), 12, 1e4)
+    p = qp.prepare(h)
+    np.testing.assert_allclose(p.h @ p.w, np.eye(12), rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(p.w, p.w.T)
 
 
 def test_one_dimension_is_the_clipped_minimiser():
@@ -71,34 +90,33 @@ def test_one_dimension_is_the_clipped_minimiser():
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_random_qps_match_the_oracle_cold(seed):
+def test_random_qps_match_the_oracle(seed):
     rng = np.random.default_rng(seed)
     active_seen = inactive_seen = 0
     for _ in range(30):
         n = int(rng.choice([1, 3, 8, 20, 30]))  # a few sizes: one compile each
         h, g, lo, hi = random_qp(rng, n, 10 ** rng.uniform(0, 6))
         want = oracle(h, g, lo, hi)
-        got = solve(qp.prepare(h), g, lo, hi, iters=30, safeguard=100)
-        np.testing.assert_allclose(np.asarray(got.v), want, rtol=0, atol=QP_TOL)
+        got = solve(qp.prepare(h), g, lo, hi, iters=steps_for(n))
+        v = np.asarray(got.v)
+        np.testing.assert_allclose(v, want, rtol=0, atol=QP_TOL)
         assert bool(got.converged)
-        assert np.all((np.asarray(got.v) >= lo) & (np.asarray(got.v) <= hi))
+        assert_kkt(h, g, lo, hi, v)
         at_bound = np.isclose(want, lo, atol=1e-12, rtol=0) | np.isclose(want, hi, atol=1e-12, rtol=0)
         active_seen += at_bound.sum()
         inactive_seen += (~at_bound).sum()
     assert active_seen > 50 and inactive_seen > 50  # both kinds of coordinate were exercised
 
 
-def test_no_bound_active_is_the_unconstrained_minimiser():
+def test_no_bound_active_is_the_unconstrained_minimiser_after_no_step():
     rng = np.random.default_rng(10)
     for _ in range(10):
         h, g, lo, hi = random_qp(rng, 20, 1e4, box="wide")
         p = qp.prepare(h)
-        got = solve(p, g, lo, hi)  # from the box point nearest 0, maybe on a bound
+        got = solve(p, g, lo, hi, iters=1)  # the start is the answer: the one step changes nothing
+        assert bool(got.converged)
         np.testing.assert_allclose(np.asarray(got.v), np.linalg.solve(h, -g), rtol=0, atol=1e-9)
         np.testing.assert_allclose(np.asarray(got.v), oracle(h, g, lo, hi), rtol=0, atol=QP_TOL)
-        inside = solve(p, g, lo, hi, v0=0.5 * (lo + hi), iters=1, safeguard=0)  # one step, no bound guessed
-        assert bool(inside.held)
-        np.testing.assert_allclose(np.asarray(inside.v), np.linalg.solve(h, -g), rtol=0, atol=1e-9)
 
 
 def test_every_bound_active_is_the_box_corner_the_gradient_points_to():
@@ -107,34 +125,28 @@ def test_every_bound_active_is_the_box_corner_the_gradient_points_to():
         h, g, lo, hi = random_qp(rng, 20, 1e3, box="tight")
         want = oracle(h, g, lo, hi)
         assert np.all(np.isclose(want, lo, rtol=0, atol=1e-12) | np.isclose(want, hi, rtol=0, atol=1e-12))
-        got = solve(qp.prepare(h), g, lo, hi)
+        got = solve(qp.prepare(h), g, lo, hi, iters=steps_for(20))
+        assert bool(got.converged)
         np.testing.assert_allclose(np.asarray(got.v), want, rtol=0, atol=QP_TOL)
 
 
-def test_a_warm_start_at_the_answer_or_near_it_needs_fewer_steps_and_gives_the_same_answer():
+def test_too_few_steps_say_so_and_more_steps_than_needed_change_nothing():
     rng = np.random.default_rng(12)
-    cold_steps, warm_steps = [], []
+    short = 0
     for _ in range(20):
         h, g, lo, hi = random_qp(rng, 20, 1e4)
         p = qp.prepare(h)
         want = oracle(h, g, lo, hi)
-        cold = solve(p, g, lo, hi, iters=30, safeguard=100)
-        # a nearby problem's answer as the start, as the MPC's shifted plan is
-        warm = solve(p, g * (1 + 1e-3 * rng.standard_normal(g.shape)), lo, hi, iters=30, safeguard=100)
-        again = solve(p, g, lo, hi, v0=warm.v, iters=30, safeguard=100)
-        at_answer = solve(p, g, lo, hi, v0=jnp.asarray(want), iters=30, safeguard=100)
-        for s in (cold, again, at_answer):
-            np.testing.assert_allclose(np.asarray(s.v), want, rtol=0, atol=QP_TOL)
-        one = solve(p, g, lo, hi, v0=cold.v, iters=1, safeguard=0)  # the answer's own sets hold
-        assert bool(one.held)
-        np.testing.assert_allclose(np.asarray(one.v), want, rtol=0, atol=QP_TOL)
-        cold_steps.append(bool(solve(p, g, lo, hi, iters=2, safeguard=0).held))
-        warm_steps.append(bool(solve(p, g, lo, hi, v0=warm.v, iters=2, safeguard=0).held))
-    assert sum(warm_steps) > sum(cold_steps)  # two active-set steps suffice more often from a warm start
-    # a start outside the box is clipped into it first
-    h, g, lo, hi = random_qp(rng, 8, 10.0)
-    s = solve(qp.prepare(h), g, lo, hi, v0=jnp.full(8, 1e6))
-    np.testing.assert_allclose(np.asarray(s.v), oracle(h, g, lo, hi), rtol=0, atol=QP_TOL)
+        active = int((np.isclose(want, lo, rtol=0, atol=1e-12) | np.isclose(want, hi, rtol=0, atol=1e-12)).sum())
+        if active >= 2:  # each step adds at most one bound: fewer steps than active bounds cannot finish
+            few = solve(p, g, lo, hi, iters=active - 1)
+            assert not bool(few.converged)
+            short += 1
+        enough = solve(p, g, lo, hi, iters=steps_for(20))
+        more = solve(p, g, lo, hi, iters=steps_for(20) + 7)
+        assert bool(enough.converged)
+        np.testing.assert_array_equal(np.asarray(enough.v), np.asarray(more.v))  # a finished problem stays put
+    assert short >= 10
 
 
 def test_batched_under_vmap_and_scan_each_problem_as_alone():
@@ -145,17 +157,34 @@ def test_batched_under_vmap_and_scan_each_problem_as_alone():
     gs = rng.standard_normal((batch, n)) * 30.0
     lo, hi = -np.ones(n), np.ones(n)
     batched = jax.jit(jax.vmap(lambda g: qp.solve(p, g, lo, hi)))(gs)
+    assert np.all(np.asarray(batched.converged))
     for b in range(batch):
         np.testing.assert_allclose(np.asarray(batched.v[b]), oracle(h, gs[b], lo, hi), rtol=0, atol=QP_TOL)
         np.testing.assert_array_equal(np.asarray(batched.v[b]), np.asarray(solve(p, gs[b], lo, hi).v))
+    # a batch of another size, and per-problem boxes: the same bits for the same problem
+    part = jax.jit(jax.vmap(lambda g, lo, hi: qp.solve(p, g, lo, hi)))(gs[:5], np.tile(lo, (5, 1)), np.tile(hi, (5, 1)))
+    np.testing.assert_array_equal(np.asarray(part.v), np.asarray(batched.v[:5]))
+    # inside a scan, as the MPC calls it
+    _, path = jax.jit(lambda gs: jax.lax.scan(lambda c, g: (c, qp.solve(p, g, lo, hi).v), 0.0, gs))(jnp.asarray(gs))
+    np.testing.assert_array_equal(np.asarray(path), np.asarray(batched.v))
 
-    def body(v, g):  # a scan warm-starting each solve from the last answer, as the MPC does
-        s = qp.solve(p, g, lo, hi, v0=v)
-        return s.v, s.v
 
-    _, path = jax.jit(lambda gs: jax.lax.scan(body, jnp.zeros(n), gs))(jnp.asarray(gs))
-    for b in range(batch):
-        np.testing.assert_allclose(np.asarray(path[b]), oracle(h, gs[b], lo, hi), rtol=0, atol=QP_TOL)
+def test_a_matrix_per_problem_and_two_nested_batches_each_problem_as_alone():
+    """Stacked conditions give each episode its own H; a vectorised sweep adds an outer batch."""
+    rng = np.random.default_rng(15)
+    n = 8
+    ps = [qp.prepare(random_qp(rng, n, 1e3)[0]) for _ in range(3)]
+    stacked = jax.tree.map(lambda *a: np.stack(a), *ps)
+    gs = rng.standard_normal((3, n)) * 30.0
+    lo, hi = -np.ones(n), np.ones(n)
+    per = jax.jit(jax.vmap(lambda p, g: qp.solve(p, g, lo, hi)))(stacked, gs)
+    nested = jax.jit(jax.vmap(lambda p, g: jax.vmap(lambda g: qp.solve(p, g, lo, hi))(g)))(
+        stacked, np.stack([gs] * 3, axis=1))
+    for k in range(3):
+        alone = np.asarray(solve(ps[k], gs[k], lo, hi).v)
+        np.testing.assert_array_equal(np.asarray(per.v[k]), alone)
+        np.testing.assert_array_equal(np.asarray(nested.v[k, k]), alone)
+        np.testing.assert_allclose(alone, oracle(np.asarray(ps[k].h), gs[k], lo, hi), rtol=0, atol=QP_TOL)
 
 
 def test_jit_and_no_jit_agree_and_float32_runs():
@@ -163,8 +192,8 @@ def test_jit_and_no_jit_agree_and_float32_runs():
     h, g, lo, hi = random_qp(rng, 10, 100.0)
     p = qp.prepare(h)
     a, b = qp.solve(p, g, lo, hi), solve(p, g, lo, hi)
-    np.testing.assert_allclose(np.asarray(a.v), np.asarray(b.v), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(np.asarray(a.v), np.asarray(b.v))
     p32 = qp.prepare(h, np.float32)
-    s32 = solve(p32, g.astype(np.float32), lo.astype(np.float32), hi.astype(np.float32), tol=1e-5)
-    assert s32.v.dtype == jnp.float32
+    s32 = solve(p32, g.astype(np.float32), lo.astype(np.float32), hi.astype(np.float32))
+    assert s32.v.dtype == jnp.float32 and bool(s32.converged)
     np.testing.assert_allclose(np.asarray(s32.v), oracle(h, g, lo, hi), rtol=0, atol=1e-3)

@@ -23,11 +23,11 @@ Per step, the state carrying the prior mean x_pred (x0 at the start) and the las
     pred_mean, pred_var = c x_pred, diag(c S c') + obs_var   (the prediction of y_k; the variance and
                                                             its surprise constants are computed once)
     x_hat = x_pred + L (y_k - c x_pred)                     (correct)
-    v = QP(g = F (x_hat - x_ss)), warm-started from the last plan shifted by one step
+    v = QP(g = F (x_hat - x_ss))                            (solved from scratch: no warm start is needed)
     u_k = clip(u_ss + v_0, u_min, u_max)                    (already in the box, to rounding)
     x_pred' = phi x_hat + gamma u_k                         (predict)
 
-The QP is :func:`carx_jax.qp.solve` (projected Newton; see there why not a library).
+The QP is :func:`carx_jax.qp.solve` (the dual active-set method; see there why not a library).
 A goal no steady state within the limits reaches gives lqg's
 :class:`~carx_jax.controllers.known_model.UnreachableGoal` warning, and the run goes on.
 """
@@ -53,17 +53,15 @@ class MPCConfig:
     """The ``mpc`` section: the horizon, the weights and filter noise (lqg's defaults), the QP solver.
 
     ``horizon``: steps planned; ``q``, ``r``, ``process_var``: as in the ``lqg`` section;
-    ``qp_iters``: primal-dual active-set steps per QP from the warm start; ``qp_safeguard``: monotone
-    projected-Newton steps after them (each step one Cholesky solve of size horizon x inputs; see
-    :func:`carx_jax.qp.solve`).
+    ``qp_iters``: dual active-set steps per QP (each adds one bound to the active set or drops one;
+    the paper plant's QPs need 4 to 11; see :func:`carx_jax.qp.solve`).
     """
 
     horizon: int = 10
     q: float = 1.0
     r: float = 1e-3
     process_var: float = 1e-6
-    qp_iters: int = 10
-    qp_safeguard: int = 2
+    qp_iters: int = 16
 
     def __post_init__(self):
         checks.int_at_least("mpc.horizon", self.horizon, 1)
@@ -71,7 +69,6 @@ class MPCConfig:
         checks.positive("mpc.r", self.r)
         checks.nonneg("mpc.process_var", self.process_var)
         checks.int_at_least("mpc.qp_iters", self.qp_iters, 1)
-        checks.int_at_least("mpc.qp_safeguard", self.qp_safeguard, 0)
 
 
 class Params(NamedTuple):
@@ -97,7 +94,6 @@ class Params(NamedTuple):
 
 class State(NamedTuple):
     x_pred: Array  # (states,) the prior mean of the state at the next reading
-    plan: Array  # (horizon * inputs,) the last plan v_0..v_{N-1}, the next warm start
 
 
 class Info(NamedTuple):
@@ -153,27 +149,25 @@ def build(settings: MPCConfig, ctx: controllers.Context) -> controllers.Controll
                     x_ss=arr(sp.x_ss), u_ss=arr(sp.u_ss),
                     u_min=arr(u_min), u_max=arr(u_max), qp=qp.prepare(h, dtype), f=arr(f),
                     lo=arr(np.tile(u_min - sp.u_ss, horizon)), hi=arr(np.tile(u_max - sp.u_ss, horizon)))
-    iters, safeguard = settings.qp_iters, settings.qp_safeguard
+    iters = settings.qp_iters
 
     def init(params: Params, y0: Array) -> State:
-        return State(x_pred=jnp.asarray(params.x0, y0.dtype),
-                     plan=jnp.clip(jnp.zeros(params.lo.shape, y0.dtype), params.lo, params.hi))
+        return State(x_pred=jnp.asarray(params.x0, y0.dtype))
 
     def step(params: Params, state: State, y: Array, key=None) -> tuple[State, Array, Info]:
         mean = linalg.matvec(params.c, state.x_pred)  # its variance and surprise constants are computed once
         x_hat = state.x_pred + linalg.matvec(params.gain, y - mean)  # correct
         g = linalg.matvec(params.f, x_hat - params.x_ss)
-        warm = jnp.concatenate([state.plan[n_inputs:], state.plan[-n_inputs:]])  # shifted, last step held
-        plan = qp.solve(params.qp, g, params.lo, params.hi, v0=warm, iters=iters, safeguard=safeguard).v
+        plan = qp.solve(params.qp, g, params.lo, params.hi, iters=iters).v
         u = jnp.clip(params.u_ss + plan[:n_inputs], params.u_min, params.u_max)
         x_pred = known_model.predict(x_hat, u, params.phi, params.gamma)
         info = Info(pred_mean=mean, pred_var=params.pred_var,
                     surprise=known_model.surprise_of(y, mean, params.log_norm, params.half_precision))
-        return State(x_pred=x_pred, plan=plan), u, info
+        return State(x_pred=x_pred), u, info
 
     field = jax.ShapeDtypeStruct((n_out,), dtype)
     return controllers.Controller(name=NAME, init=init, step=step, params=params,
-                                  layout=(n_states, n_inputs, n_out, horizon, iters, safeguard, ctx.dtype),
+                                  layout=(n_states, n_inputs, n_out, horizon, iters, ctx.dtype),
                                   summary_fields=("surprise",), info={f: field for f in Info._fields})
 
 
