@@ -182,7 +182,7 @@ def _lanes(w: Array, g: Array, lo: Array, hi: Array, iters: int) -> tuple[Array,
     return v, (pushing < 0) & ~jnp.any(violated, axis=0)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _solver(iters: int):
     """The solver for ``iters`` steps: one problem as a batch of one, and a batch (under ``vmap``)
     with the episodes moved to the last axis."""

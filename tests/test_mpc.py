@@ -67,6 +67,49 @@ def numpy_mpc(cfg, noise, name="mpc"):
     return us
 
 
+def test_the_paper_plants_qps_finish_within_the_default_steps_and_match_the_oracle():
+    """Every QP of 40 closed-loop episodes (3 600 problems; 4 to 11 steps each were measured, the
+    default runs 16): the solver's flag says it finished, and its plan is the oracle's."""
+    import jax
+
+    from carx_jax import qp
+    from carx_jax.controllers.mpc import MPCConfig
+
+    cfg = load_config(["conditions=[mpc]", "mc.progress=off", "output.figures=false"])
+    settings = cfg.settings("mpc")
+    assert settings.qp_iters == MPCConfig().qp_iters == 16
+    model, sig = cfg.plant.linear_model(), cfg.signals
+    sp = known_model.set_point(model, cfg.agent.goal_mean, sig.u_min, sig.u_max)
+    _, p_mat = known_model.lqr(model, settings.q, settings.r)
+    gain, _ = known_model.kalman(model, settings.process_var)
+    hess, lin = oracle_plan(model, settings, p_mat, settings.horizon)
+    chol = np.linalg.cholesky(hess)
+    lo = np.tile(np.asarray(sig.u_min) - sp.u_ss, settings.horizon)
+    hi = np.tile(np.asarray(sig.u_max) - sp.u_ss, settings.horizon)
+    noise = np.asarray(episode.episode_noise(cfg.seed, np.arange(40), cfg.steps, cfg.n_agents))
+    m = model.gamma.shape[1]
+    gs, plans = [], []
+    for e in range(noise.shape[0]):
+        x = x_pred = np.asarray(model.x0, float)
+        for t in range(cfg.steps):
+            y = model.c @ x + np.sqrt(model.obs_noise_var) * noise[e, t]
+            x_hat = x_pred + gain @ (y - model.c @ x_pred)
+            g = lin @ (x_hat - sp.x_ss)
+            plan = lsq_linear(chol.T, -np.linalg.solve(chol, g), bounds=(lo, hi), method="bvls", tol=1e-15,
+                              max_iter=10_000).x
+            gs.append(g)
+            plans.append(plan)
+            u = np.clip(sp.u_ss + plan[:m], sig.u_min, sig.u_max)
+            x_pred = model.phi @ x_hat + model.gamma @ u
+            x = model.phi @ x + model.gamma @ u
+    prepared = qp.prepare(hess)
+    got = jax.jit(jax.vmap(lambda g: qp.solve(prepared, g, lo, hi, iters=settings.qp_iters)))(np.asarray(gs))
+    assert np.all(np.asarray(got.converged))
+    np.testing.assert_allclose(np.asarray(got.v), np.asarray(plans), rtol=0, atol=QP_TOL)
+    at_bound = np.isclose(np.asarray(plans), lo, atol=1e-12) | np.isclose(np.asarray(plans), hi, atol=1e-12)
+    assert at_bound.sum(axis=1).max() >= 4  # the limits bind: the steps did work
+
+
 def engine(cfg, name):
     noise = np.asarray(episode.episode_noise(cfg.seed, np.arange(EPISODES), cfg.steps, cfg.n_agents))
     return noise, episode.rollout_condition(cfg, name, noise)

@@ -1,13 +1,22 @@
 """Numbers recorded before the redesign of the engine's contracts stay, to the bit.
 
-``tests/data/summary_before_redesign.json`` is the summary.json that the engine of
+``tests/data/summary_before_redesign*.json`` are the summary.json files that the engine of
 version 0.2.0 (commit 1576c6b) wrote for
-``carx-jax episodes=300 steps=40 mc.chunk_size=128 output.figures=false``. The same
-experiment must give the same numbers now: every mean, standard error, CI and
-count of every metric and per-step curve, the settled shares, the medians and the
-paired mean differences, bit for bit. The p-values and the Wilson intervals are now
-scipy.stats' (the same formulas, computed in another order), so they are held to a
-few units in the last place instead.
+``carx-jax episodes=300 steps=40 mc.chunk_size=128 output.figures=false``, one per kind of
+machine: XLA compiles for the CPU it runs on, and the closed loop's last bits differ between
+CPU kinds (measured: an AMD EPYC with AVX2 and the machine of the first recording differ from
+the 14th digit on, for 0.2.0 and today's engine alike). The same experiment must give the
+numbers 0.2.0 gave on one of these machines: every mean, standard error, CI and count of every
+metric and per-step curve, the settled shares, the medians and the paired mean differences,
+bit for bit. The p-values and the Wilson intervals are now scipy.stats' (the same formulas,
+computed in another order), so they are held to a few units in the last place instead.
+
+On a kind of machine not recorded yet, ``test_this_machine_kind_is_recorded`` fails and says
+how to record it (run commit 1576c6b's engine there, and add its summary.json here).
+
+- ``summary_before_redesign.json``: the first recording (CPU not noted; the 2026-12 VMs
+  before 2026-12-16).
+- ``summary_before_redesign_amd_epyc.json``: an AMD EPYC VM, AVX2 without AVX-512 (2026-12-16).
 """
 
 import json
@@ -18,16 +27,38 @@ import pytest
 
 from carx_jax import experiment, load_config, montecarlo
 
-BEFORE = pathlib.Path(__file__).parent / "data" / "summary_before_redesign.json"
+RECORDED = sorted((pathlib.Path(__file__).parent / "data").glob("summary_before_redesign*.json"))
 ARGS = ["episodes=300", "steps=40", "mc.chunk_size=128", "output.figures=false"]
 ULPS = 8  # Wilson bounds: scipy's arrangement of the same closed form (measured: within 4.5 ulp)
 P_RTOL = 1e-11  # sign-test and Wilcoxon p: scipy's exact tail sums and normal tail (measured: 1.6e-12)
 
 
+def _this_machines(recorded: list[dict], new: dict) -> dict | None:
+    """The recording whose per-step curves this run reproduces exactly (the machine kind's), else None."""
+    return next((old for old in recorded if all(
+        new["conditions"][name]["per_step"] == cond["per_step"] for name, cond in old["conditions"].items())), None)
+
+
 @pytest.fixture(scope="module")
-def pair():
+def runs():
     cfg = load_config(ARGS)
-    return json.loads(BEFORE.read_text()), experiment.summarize(cfg, montecarlo.run(cfg)).to_json()
+    return [json.loads(p.read_text()) for p in RECORDED], experiment.summarize(cfg, montecarlo.run(cfg)).to_json()
+
+
+@pytest.fixture(scope="module")
+def pair(runs):
+    recorded, new = runs
+    return _this_machines(recorded, new) or recorded[0], new  # no match: the checks below show the differences
+
+
+def test_this_machine_kind_is_recorded(runs):
+    recorded, new = runs
+    assert len(recorded) >= 2
+    assert _this_machines(recorded, new) is not None, (
+        "this run reproduces none of the recorded machines' numbers: on a new kind of CPU, run "
+        "`git worktree add /tmp/v020 1576c6b` and its `carx-jax episodes=300 steps=40 mc.chunk_size=128 "
+        "output.figures=false` here, and add its summary.json to tests/data/ as summary_before_redesign_<cpu>.json; "
+        "on a recorded machine, the engine's numbers have changed")
 
 
 def _close_ulps(a, b, ulps=ULPS):

@@ -118,11 +118,10 @@ hydra:
     - hydra.mode=MULTIRUN
     task:
     - experiment=baselines
-    - mc.progress=log
   job:
     name: carx-jax
     chdir: false
-    override_dirname: experiment=baselines,mc.progress=log
+    override_dirname: experiment=baselines
     id: '0'
     num: 0
     config_name: config

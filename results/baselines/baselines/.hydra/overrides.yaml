@@ -1,2 +1,1 @@
 - experiment=baselines
-- mc.progress=log

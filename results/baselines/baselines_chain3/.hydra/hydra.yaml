@@ -118,11 +118,10 @@ hydra:
     - hydra.mode=MULTIRUN
     task:
     - experiment=baselines_chain3
-    - mc.progress=log
   job:
     name: carx-jax
     chdir: false
-    override_dirname: experiment=baselines_chain3,mc.progress=log
+    override_dirname: experiment=baselines_chain3
     id: '1'
     num: 1
     config_name: config

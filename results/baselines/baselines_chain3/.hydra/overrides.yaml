@@ -1,2 +1,1 @@
 - experiment=baselines_chain3
-- mc.progress=log

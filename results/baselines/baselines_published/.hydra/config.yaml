@@ -33,12 +33,11 @@ mpc:
   q: 1.0
   r: 0.001
   process_var: 1.0e-06
-  qp_iters: 10
-  qp_safeguard: 2
+  qp_iters: 16
 mc:
   chunk_size: 1000
   keep_trajectories: 16
-  progress: log
+  progress: auto
   log_every_s: 10.0
   vectorize_sweep: false
   shard: true

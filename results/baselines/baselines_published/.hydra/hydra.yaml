@@ -118,11 +118,10 @@ hydra:
     - hydra.mode=MULTIRUN
     task:
     - experiment=baselines_published
-    - mc.progress=log
   job:
     name: carx-jax
     chdir: false
-    override_dirname: experiment=baselines_published,mc.progress=log
+    override_dirname: experiment=baselines_published
     id: '2'
     num: 2
     config_name: config

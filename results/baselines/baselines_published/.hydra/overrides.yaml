@@ -1,2 +1,1 @@
 - experiment=baselines_published
-- mc.progress=log
