@@ -38,17 +38,24 @@ def oracle_plan(model, settings, p_mat, horizon):
     return hess, lin
 
 
-def numpy_mpc(cfg, noise, name="mpc"):
+def oracle_problem(cfg, name="mpc"):
+    """The oracle's set point, filter gain, condensed QP (H, F) and the box of the plan."""
     settings = cfg.settings(name)
-    model = cfg.plant.linear_model()
-    sig = cfg.signals
+    model, sig = cfg.plant.linear_model(), cfg.signals
     sp = known_model.set_point(model, cfg.agent.goal_mean, sig.u_min, sig.u_max)
     _, p_mat = known_model.lqr(model, settings.q, settings.r)
     gain, _ = known_model.kalman(model, settings.process_var)
     hess, lin = oracle_plan(model, settings, p_mat, settings.horizon)
-    chol = np.linalg.cholesky(hess)
     lo = np.tile(np.asarray(sig.u_min) - sp.u_ss, settings.horizon)
     hi = np.tile(np.asarray(sig.u_max) - sp.u_ss, settings.horizon)
+    return model, sp, gain, hess, lin, lo, hi
+
+
+def numpy_mpc(cfg, noise, name="mpc", qps=None):
+    """The controls of a plain-loop MPC on ``noise``; each step's (g, plan) appended to ``qps`` if given."""
+    model, sp, gain, hess, lin, lo, hi = oracle_problem(cfg, name)
+    sig = cfg.signals
+    chol = np.linalg.cholesky(hess)
     phi, gamma, c = model.phi, model.gamma, model.c
     m = gamma.shape[1]
     us = np.zeros((noise.shape[0], cfg.steps, m))
@@ -60,6 +67,8 @@ def numpy_mpc(cfg, noise, name="mpc"):
             g = lin @ (x_hat - sp.x_ss)
             r = lsq_linear(chol.T, -np.linalg.solve(chol, g), bounds=(lo, hi), method="bvls", tol=1e-15,
                            max_iter=10_000)
+            if qps is not None:
+                qps.append((g, r.x))
             u = np.clip(sp.u_ss + r.x[:m], sig.u_min, sig.u_max)
             us[e, t] = u
             x_pred = phi @ x_hat + gamma @ u
@@ -78,35 +87,15 @@ def test_the_paper_plants_qps_finish_within_the_default_steps_and_match_the_orac
     cfg = load_config(["conditions=[mpc]", "mc.progress=off", "output.figures=false"])
     settings = cfg.settings("mpc")
     assert settings.qp_iters == MPCConfig().qp_iters == 16
-    model, sig = cfg.plant.linear_model(), cfg.signals
-    sp = known_model.set_point(model, cfg.agent.goal_mean, sig.u_min, sig.u_max)
-    _, p_mat = known_model.lqr(model, settings.q, settings.r)
-    gain, _ = known_model.kalman(model, settings.process_var)
-    hess, lin = oracle_plan(model, settings, p_mat, settings.horizon)
-    chol = np.linalg.cholesky(hess)
-    lo = np.tile(np.asarray(sig.u_min) - sp.u_ss, settings.horizon)
-    hi = np.tile(np.asarray(sig.u_max) - sp.u_ss, settings.horizon)
-    noise = np.asarray(episode.episode_noise(cfg.seed, np.arange(40), cfg.steps, cfg.n_agents))
-    m = model.gamma.shape[1]
-    gs, plans = [], []
-    for e in range(noise.shape[0]):
-        x = x_pred = np.asarray(model.x0, float)
-        for t in range(cfg.steps):
-            y = model.c @ x + np.sqrt(model.obs_noise_var) * noise[e, t]
-            x_hat = x_pred + gain @ (y - model.c @ x_pred)
-            g = lin @ (x_hat - sp.x_ss)
-            plan = lsq_linear(chol.T, -np.linalg.solve(chol, g), bounds=(lo, hi), method="bvls", tol=1e-15,
-                              max_iter=10_000).x
-            gs.append(g)
-            plans.append(plan)
-            u = np.clip(sp.u_ss + plan[:m], sig.u_min, sig.u_max)
-            x_pred = model.phi @ x_hat + model.gamma @ u
-            x = model.phi @ x + model.gamma @ u
+    _, _, _, hess, _, lo, hi = oracle_problem(cfg)
+    qps = []
+    numpy_mpc(cfg, np.asarray(episode.episode_noise(cfg.seed, np.arange(40), cfg.steps, cfg.n_agents)), qps=qps)
+    gs, plans = (np.asarray(a) for a in zip(*qps))
     prepared = qp.prepare(hess)
-    got = jax.jit(jax.vmap(lambda g: qp.solve(prepared, g, lo, hi, iters=settings.qp_iters)))(np.asarray(gs))
-    assert np.all(np.asarray(got.converged))
-    np.testing.assert_allclose(np.asarray(got.v), np.asarray(plans), rtol=0, atol=QP_TOL)
-    at_bound = np.isclose(np.asarray(plans), lo, atol=1e-12) | np.isclose(np.asarray(plans), hi, atol=1e-12)
+    got = jax.jit(jax.vmap(lambda g: qp.solve(prepared, g, lo, hi, iters=settings.qp_iters)))(gs)
+    assert gs.shape == (40 * cfg.steps, 20) and np.all(np.asarray(got.converged))
+    np.testing.assert_allclose(np.asarray(got.v), plans, rtol=0, atol=QP_TOL)
+    at_bound = np.isclose(plans, lo, atol=1e-12) | np.isclose(plans, hi, atol=1e-12)
     assert at_bound.sum(axis=1).max() >= 4  # the limits bind: the steps did work
 
 
