@@ -23,13 +23,23 @@ import numpy as np
 FIELDS = ("u", "y", "z", "surprise", "efe")
 
 
-def kernels():
-    """The compiled kernels module (imports numba)."""
+VARIANTS = ("exact", "fast")
+
+
+def kernels(variant: str = "exact"):
+    """The compiled kernels module of ``variant`` (imports numba): ``"exact"``, the engine's arithmetic
+    step for step (:mod:`carx_jax._peer_numba`), or ``"fast"``, the same algorithm written for speed
+    (:mod:`carx_jax._peer_fast`: Sherman-Morrison inverse, closed-form cubic roots)."""
+    if variant not in VARIANTS:
+        raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
     try:
-        from carx_jax import _peer_numba
+        if variant == "fast":
+            from carx_jax import _peer_fast as module
+        else:
+            from carx_jax import _peer_numba as module
     except ImportError as err:  # numba missing (or broken)
         raise ImportError(f"carx_jax.peer needs numba: pip install -e .[bench] ({err})") from err
-    return _peer_numba
+    return module
 
 
 def problem(cfg, name: str) -> dict:
@@ -85,6 +95,7 @@ def problem(cfg, name: str) -> dict:
         "alpha0": float(settings.alpha0),
         "beta0": float(settings.beta0),
         "sqrt_lambda0": float(np.sqrt(np.float64(settings.lambda0))),
+        "lambda0": float(settings.lambda0),
         "eta": float(settings.eta),
         "goal_mean": np.asarray(settings.goal_mean, np.float64),
         "goal_var": np.asarray(settings.goal_var, np.float64),
@@ -94,33 +105,36 @@ def problem(cfg, name: str) -> dict:
 
 ARGS = ("phi", "gamma", "init_state", "obs_std", "u_min", "u_max", "grid", "centred", "iters", "gather", "features",
         "j", "hist", "mem_u", "log_norm", "alpha0", "beta0", "sqrt_lambda0", "eta", "goal_mean", "goal_var", "scale")
+FAST_ARGS = ("phi", "gamma", "init_state", "obs_std", "u_min", "u_max", "grid", "centred", "gather", "features", "j",
+             "hist", "mem_u", "log_norm", "alpha0", "beta0", "lambda0", "eta", "goal_mean", "goal_var", "scale")
 
 
-def run_problem(prob: dict, noise) -> dict[str, np.ndarray]:
-    """The episodes of ``noise`` (episodes, steps + 1, agents) under ``prob`` (see :func:`problem`)."""
-    k = kernels()
+def run_problem(prob: dict, noise, variant: str = "exact") -> dict[str, np.ndarray]:
+    """The episodes of ``noise`` (episodes, steps + 1, agents) under ``prob`` (see :func:`problem`),
+    by the kernel of ``variant`` (see :func:`kernels`)."""
+    k = kernels(variant)
     noise = np.ascontiguousarray(noise, np.float64)
     e, steps, n = noise.shape[0], noise.shape[1] - 1, noise.shape[2]
     if len(prob["log_norm"]) < steps:
         raise ValueError(f"noise has {steps} steps, the problem was built for {len(prob['log_norm'])}")
     out = {f: np.empty((e, steps, n)) for f in FIELDS}
-    k.episodes(noise, *(prob[a] for a in ARGS), *(out[f] for f in FIELDS))
+    k.episodes(noise, *(prob[a] for a in (FAST_ARGS if variant == "fast" else ARGS)), *(out[f] for f in FIELDS))
     return out
 
 
-def rollout_condition(cfg, name: str, noise) -> dict[str, np.ndarray]:
+def rollout_condition(cfg, name: str, noise, variant: str = "exact") -> dict[str, np.ndarray]:
     """Condition ``name`` of ``cfg`` on ``noise`` (episodes, steps + 1, agents), like
     :func:`carx_jax.episode.rollout_condition`: ``{field: (episodes, steps, agents)}`` for
     ``u``, ``y``, ``z``, ``surprise`` and ``efe``."""
     expected = (cfg.steps + 1, cfg.n_agents)
     if np.ndim(noise) != 3 or tuple(np.shape(noise)[1:]) != expected:
         raise ValueError(f"noise has shape {np.shape(noise)}: must be (episodes, {expected[0]}, {expected[1]})")
-    return run_problem(problem(cfg, name), noise)
+    return run_problem(problem(cfg, name), noise, variant)
 
 
-def run(cfg, noise) -> dict[str, dict[str, np.ndarray]]:
-    """Every condition of ``cfg`` on the same ``noise``: ``{condition: fields}``."""
-    return {name: rollout_condition(cfg, name, noise) for name in cfg.condition_names}
+def run(cfg, noise, variant: str = "exact") -> dict[str, dict[str, np.ndarray]]:
+    """Every condition of ``cfg`` on the same ``noise``: ``{condition: fields}`` (``variant``: see :func:`kernels`)."""
+    return {name: rollout_condition(cfg, name, noise, variant) for name in cfg.condition_names}
 
 
-__all__ = ["FIELDS", "kernels", "problem", "rollout_condition", "run", "run_problem"]
+__all__ = ["FIELDS", "VARIANTS", "kernels", "problem", "rollout_condition", "run", "run_problem"]

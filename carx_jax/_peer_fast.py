@@ -1,0 +1,255 @@
+"""The fast Numba kernel of :mod:`carx_jax.peer` (``variant="fast"``; imports numba at the top).
+
+The same algorithm as :mod:`carx_jax._peer_numba`, written for speed rather than
+for the engine's rounding: the precision's inverse kept by Sherman-Morrison
+rank-one updates (no Cholesky factor, no substitutions), the mean in gain form,
+the moments read off the inverse (q0 = x0' Linv x0, w = (Linv x0)_j, p = Linv_jj),
+and the stationary cubic's rising roots in closed form (Cardano, or the
+trigonometric form for three real roots, then two Newton steps) instead of
+bisection. The candidates are the engine's kind (the grid's ends and +-2 cells
+around each rising root, clipped to the range; with one real root, the real part
+of the complex pair stands in for a second, so that a near-double root is not
+missed), scored by J from the moments with the engine's tie rules.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+INT32_MAX = 2147483647
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _newton(c0, c1, c2, c3, r):
+    for _ in range(2):
+        f = ((c0 * r + c1) * r + c2) * r + c3
+        df = (3.0 * c0 * r + 2.0 * c1) * r + c2
+        if df != 0.0:
+            step = f / df
+            if math.isfinite(step):
+                r = r - step
+    return r
+
+
+@njit(cache=True, error_model="numpy")
+def rising_roots(c0, c1, c2, c3):
+    """The smallest and largest real roots of c0 u^3 + c1 u^2 + c2 u + c3 (c0 > 0), or, with one real
+    root, that root and the real part of the complex pair."""
+    a = c1 / c0
+    b = c2 / c0
+    c = c3 / c0
+    a3 = a / 3.0
+    pp = b - a * a3
+    qq = (2.0 * a3 * a3 - b) * a3 + c
+    half_q = 0.5 * qq
+    third_p = pp / 3.0
+    disc = half_q * half_q + third_p * third_p * third_p
+    if disc > 0.0:
+        sq = math.sqrt(disc)
+        big = -half_q - sq if half_q >= 0.0 else -half_q + sq
+        aa = math.copysign(abs(big) ** (1.0 / 3.0), big)
+        bb = -third_p / aa if aa != 0.0 else 0.0
+        r1 = aa + bb - a3
+        r2 = -0.5 * (aa + bb) - a3
+    else:
+        m = 2.0 * math.sqrt(max(-third_p, 0.0))
+        if m == 0.0:
+            r1 = -a3
+            r2 = -a3
+        else:
+            arg = 3.0 * qq / (pp * m) if pp != 0.0 else 0.0
+            arg = min(max(arg, -1.0), 1.0)
+            phi = math.acos(arg) / 3.0
+            r1 = m * math.cos(phi) - a3  # the largest
+            r2 = m * math.cos(phi + 2.0 * math.pi / 3.0) - a3  # the smallest
+    return _newton(c0, c1, c2, c3, r1), _newton(c0, c1, c2, c3, r2)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _centre(r, lo, hi, cell):
+    if math.isnan(r):
+        r = lo
+    r = min(max(r, lo), hi)
+    return int(math.floor((r - lo) / cell + 0.5))
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _efe(m0, s, q0, w, p, u, kb, goal_mean, ka, kc, e_):
+    m = m0 + s * u
+    q = q0 + 2.0 * w * u + p * u * u
+    dd = m - goal_mean
+    return ka * (dd * dd) + kb * (q + 1.0) - kc * math.log1p(q) + e_ * u * u
+
+
+@njit(cache=True, error_model="numpy")
+def act(linv, mean, alpha, beta, x0, j, grid, lo, hi, centred, goal_mean, goal_var, eta, scale, v0):
+    """(grid index, J at it) from the inverse precision ``linv``."""
+    n = grid.shape[0]
+    d = x0.shape[0]
+    m0 = 0.0
+    q0 = 0.0
+    for k in range(d):
+        acc = 0.0
+        for l in range(d):
+            acc += linv[k, l] * x0[l]
+        v0[k] = acc
+        m0 += mean[k] * x0[k]
+        q0 += x0[k] * acc
+    s = mean[j]
+    w = v0[j]
+    p = linv[j, j]
+    symmetric = (s == 0.0) and (w == 0.0) and centred
+    ka = scale / (2.0 * goal_var)
+    kb = scale * beta / (alpha - 1.0) / (2.0 * goal_var)
+    kc = scale * 0.5
+    e_ = 0.5 * eta
+    dd = m0 - goal_mean
+    l0 = 2.0 * (ka * s * dd + kb * w)
+    l1 = 2.0 * (ka * s * s + kb * p + e_)
+    c0 = l1 * p
+    c1 = l0 * p + l1 * 2.0 * w
+    c2 = l0 * 2.0 * w + l1 * (q0 + 1.0) - 2.0 * kc * p
+    c3 = l0 * (q0 + 1.0) - 2.0 * kc * w
+    r1, r2 = rising_roots(c0, c1, c2, c3)
+    cell = (hi - lo) / (n - 1)
+    ca = _centre(r1, lo, hi, cell)
+    cb = _centre(r2, lo, hi, cell)
+    base = n - (n + 1) // 2
+    best = math.inf
+    best_key = INT32_MAX
+    for c in range(12):
+        if c == 0:
+            ci = 0
+        elif c == 1:
+            ci = n - 1
+        elif c < 7:
+            ci = min(max(ca + c - 4, 0), n - 1)
+        else:
+            ci = min(max(cb + c - 9, 0), n - 1)
+        upper = ci if ci >= base else n - 1 - ci
+        at = upper if symmetric else ci
+        key = -upper if symmetric else ci
+        v = _efe(m0, s, q0, w, p, grid[at], kb, goal_mean, ka, kc, e_)
+        if v < best or (v == best and key < best_key):
+            best = v
+            best_key = key
+    index = n - 1 + best_key if symmetric else best_key
+    return index, best
+
+
+@njit(cache=True, error_model="numpy")
+def episode(noise, phi, gamma, init_state, obs_std, u_min, u_max, grid, centred, gather, features, j, hist,
+            mem_u, log_norm, alpha0, beta0, lambda0, eta, goal_mean, goal_var, scale,
+            out_u, out_y, out_z, out_surprise, out_efe):
+    """One episode (the engine's order: read, score and update, act, step the plant)."""
+    n_agents, d = gather.shape
+    steps = out_u.shape[0]
+    ns = init_state.shape[0]
+    mean = np.zeros((n_agents, d))
+    linv = np.zeros((n_agents, d, d))
+    for i in range(n_agents):
+        for k in range(d):
+            linv[i, k, k] = 1.0 / lambda0
+    alpha = np.full(n_agents, alpha0)
+    beta = np.full(n_agents, beta0)
+    yhist = np.zeros((n_agents, hist))
+    uhist = np.zeros((n_agents, mem_u))
+    flat = np.zeros(n_agents * hist + n_agents * mem_u)
+    x = np.zeros(d)
+    v = np.zeros(d)
+    state = init_state.copy()
+    nxt = np.zeros(ns)
+    u = np.zeros(n_agents)
+    y = np.zeros(n_agents)
+    half_log_pi = 0.5 * math.log(math.pi)
+    for i in range(n_agents):
+        y[i] = state[i] + obs_std * noise[0, i]
+    for step in range(steps):
+        for i in range(n_agents):
+            for h in range(hist):
+                flat[i * hist + h] = yhist[i, h]
+            for h in range(mem_u):
+                flat[n_agents * hist + i * mem_u + h] = uhist[i, h]
+        ln = log_norm[step]
+        for i in range(n_agents):
+            for k in range(d):
+                x[k] = flat[gather[i, k]] if features[i, k] else 0.0
+            li = linv[i]
+            r = 0.0
+            loc = 0.0
+            for k in range(d):
+                acc = 0.0
+                for l in range(d):
+                    acc += li[k, l] * x[l]
+                v[k] = acc
+                r += x[k] * acc
+                loc += mean[i, k] * x[k]
+            err = y[i] - loc
+            denom = 1.0 + r
+            nu = 2.0 * alpha[i]
+            scale2 = beta[i] / alpha[i] * denom
+            z2 = err * err / (nu * scale2)
+            logpdf = ln - half_log_pi - 0.5 * math.log(nu * scale2) - 0.5 * (nu + 1.0) * math.log1p(z2)
+            out_surprise[step, i] = -logpdf
+            ratio = err / denom
+            inv_denom = 1.0 / denom
+            for k in range(d):
+                mean[i, k] += v[k] * ratio
+                vk = v[k] * inv_denom
+                for l in range(k, d):
+                    upd = li[k, l] - vk * v[l]
+                    li[k, l] = upd
+                    li[l, k] = upd
+            alpha[i] += 0.5
+            beta[i] += 0.5 * err * err / denom
+        for i in range(n_agents):
+            for h in range(hist - 1, 0, -1):
+                yhist[i, h] = yhist[i, h - 1]
+            yhist[i, 0] = y[i]
+        for i in range(n_agents):
+            for h in range(hist):
+                flat[i * hist + h] = yhist[i, h]
+            flat[n_agents * hist + i * mem_u] = 0.0
+            for h in range(1, mem_u):
+                flat[n_agents * hist + i * mem_u + h] = uhist[i, h - 1]
+        for i in range(n_agents):
+            for k in range(d):
+                x[k] = flat[gather[i, k]] if features[i, k] else 0.0
+            index, best = act(linv[i], mean[i], alpha[i], beta[i], x, j, grid, u_min, u_max, centred,
+                              goal_mean[i], goal_var[i], eta, scale, v)
+            u[i] = grid[index]
+            out_efe[step, i] = best
+        for i in range(n_agents):
+            for h in range(mem_u - 1, 0, -1):
+                uhist[i, h] = uhist[i, h - 1]
+            uhist[i, 0] = u[i]
+            out_u[step, i] = u[i]
+            out_y[step, i] = y[i]
+        for i in range(n_agents):
+            u[i] = min(max(u[i], u_min), u_max)
+        for r1 in range(ns):
+            acc = 0.0
+            for k in range(ns):
+                acc += phi[r1, k] * state[k]
+            for k in range(gamma.shape[1]):
+                acc += gamma[r1, k] * u[k]
+            nxt[r1] = acc
+        for r1 in range(ns):
+            state[r1] = nxt[r1]
+        for i in range(n_agents):
+            out_z[step, i] = state[i]
+            y[i] = state[i] + obs_std * noise[step + 1, i]
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def episodes(noise, phi, gamma, init_state, obs_std, u_min, u_max, grid, centred, gather, features, j, hist,
+             mem_u, log_norm, alpha0, beta0, lambda0, eta, goal_mean, goal_var, scale,
+             out_u, out_y, out_z, out_surprise, out_efe):
+    """:func:`episode` for every row of ``noise`` (episodes, steps + 1, agents), in parallel over episodes."""
+    for e in prange(noise.shape[0]):
+        episode(noise[e], phi, gamma, init_state, obs_std, u_min, u_max, grid, centred, gather, features, j,
+                hist, mem_u, log_norm, alpha0, beta0, lambda0, eta, goal_mean, goal_var, scale,
+                out_u[e], out_y[e], out_z[e], out_surprise[e], out_efe[e])
