@@ -44,6 +44,32 @@ def test_peer_chooses_the_engines_controls_and_reads_the_same(paper, name):
     assert np.all(u[np.arange(EPISODES)[:, None], first, np.arange(cfg.n_agents)] < 0)
 
 
+FAST_TOL = 1e-9  # the fast kernel rounds otherwise (inverse precision, closed-form roots): last bits only
+
+
+@pytest.mark.parametrize("name", ["coupled", "uncoupled"])
+def test_fast_peer_chooses_the_engines_controls(paper, name):
+    cfg, runs = paper
+    noise, _, want = runs[name]
+    got = peer.rollout_condition(cfg, name, noise, variant="fast")
+    np.testing.assert_array_equal(got["u"], want["u"])  # exactly the engine's grid points, the tie rule's too
+    for field in ("y", "z", "surprise", "efe"):
+        np.testing.assert_allclose(got[field], want[field], rtol=0, atol=FAST_TOL, err_msg=field)
+
+
+def test_fast_peer_run_and_other_settings():
+    cfg = carx_jax.load_config(["steps=40", "agent.efe_form=legacy", "plant.u_max=2.0", "agent.goal_mean=[0.5,-1.0]",
+                                "agent.n_grid=301"])
+    noise = np.asarray(episode.episode_noise(cfg.seed, np.arange(100, 104), cfg.steps, cfg.n_agents))
+    fast = peer.run(cfg, noise, variant="fast")
+    for name in cfg.condition_names:
+        want = episode.rollout_condition(cfg, name, noise)
+        np.testing.assert_array_equal(fast[name]["u"], want["u"])
+        np.testing.assert_allclose(fast[name]["surprise"], want["surprise"], rtol=0, atol=FAST_TOL)
+    with pytest.raises(ValueError):
+        peer.run(cfg, noise, variant="quick")
+
+
 def test_coupled_and_uncoupled_differ(paper):
     _, runs = paper
     assert np.any(runs["coupled"][1]["u"] != runs["uncoupled"][1]["u"])
