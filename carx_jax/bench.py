@@ -9,7 +9,7 @@ steps, 120 substeps, both conditions on common noise):
   per condition, timed from outside (the target: under 5 s on 2 cores);
 * the plain per-episode NumPy loop of :mod:`carx_jax.numpy_loop` on a few episodes, and the ratio;
 * float32 against float64: speed and the largest change in the summary statistics;
-* with ``--peer`` only: the Numba peer of the engine's algorithm (:mod:`carx_jax.peer`), checked
+* with ``--peer`` only: the Numba peers of the engine's algorithm (:mod:`carx_jax.peer`, the exact and the fast kernel), checked
   against the engine and timed beside it (``peer.json``);
 * cost against the number of steps; each condition preset alone (``--conditions``); the peak
   resident memory.
@@ -240,20 +240,22 @@ def _peer_noise(cfg) -> np.ndarray:
     return np.asarray(carx_jax.episode_noise(cfg.seed, np.arange(cfg.episodes), cfg.steps, cfg.n_agents, cfg.dtype))
 
 
-def check_peer(episodes: int = 8) -> dict:
-    """The Numba peer against the engine's rollout on ``episodes`` episodes of each condition: the same
-    controls at every step (RuntimeError otherwise) and the largest differences of y and the surprise."""
+def check_peer(episodes: int = 8, variant: str = "exact") -> dict:
+    """The Numba peer (kernel ``variant``) against the engine's rollout on ``episodes`` episodes of each
+    condition: the same controls at every step (RuntimeError otherwise) and the largest differences of y
+    and the surprise."""
     from carx_jax import episode, peer
 
     cfg = _cfg(episodes)
     noise = _peer_noise(cfg)
     out = {"episodes_per_condition": episodes, "steps": cfg.steps}
     for name in cfg.condition_names:
-        got, want = peer.rollout_condition(cfg, name, noise), episode.rollout_condition(cfg, name, noise)
+        got = peer.rollout_condition(cfg, name, noise, variant)
+        want = episode.rollout_condition(cfg, name, noise)
         differ = int(np.sum(got["u"] != want["u"]))
         if differ:
-            raise RuntimeError(f"carx_jax.peer chose other controls than the engine in condition {name!r}: "
-                               f"{differ} of {got['u'].size} (episode, step, agent) controls differ")
+            raise RuntimeError(f"carx_jax.peer (variant {variant!r}) chose other controls than the engine in "
+                               f"condition {name!r}: {differ} of {got['u'].size} (episode, step, agent) controls differ")
         out[name] = {"controls_compared": int(got["u"].size), "controls_differ": differ,
                      **{f"max_abs_diff_{f}": float(np.max(np.abs(got[f] - want[f]))) for f in ("y", "surprise")}}
     return out
@@ -275,8 +277,8 @@ def time_engine_warm(episodes: int, repeats: int = 3) -> dict:
             "episodes_per_s": total / min(runs)}
 
 
-def time_peer(episodes: int, repeats: int = 3) -> dict:
-    """The peer warm (compiled, or loaded from Numba's disk cache, by a small first call), both
+def time_peer(episodes: int, repeats: int = 3, variant: str = "exact") -> dict:
+    """The peer (kernel ``variant``) warm (compiled, or loaded from Numba's disk cache, by a small first call), both
     conditions on the engine's noise: best of ``repeats``, with and without drawing the noise."""
     from carx_jax import peer
 
@@ -288,17 +290,17 @@ def time_peer(episodes: int, repeats: int = 3) -> dict:
     noise_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     for prob in problems.values():
-        peer.run_problem(prob, noise[:2])  # compiles, or loads the kernels from Numba's cache
+        peer.run_problem(prob, noise[:2], variant)  # compiles, or loads the kernels from Numba's cache
     load_s = time.perf_counter() - t0
     runs = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         for prob in problems.values():
-            peer.run_problem(prob, noise)
+            peer.run_problem(prob, noise, variant)
         runs.append(time.perf_counter() - t0)
     total = episodes * len(cfg.conditions)
     best = min(runs)
-    return {"episodes_per_condition": episodes, "first_small_call_s": load_s, "warm_s": runs, "best_s": best,
+    return {"variant": variant, "episodes_per_condition": episodes, "first_small_call_s": load_s, "warm_s": runs, "best_s": best,
             "episodes_per_s": total / best, "noise_draw_s": noise_s,
             "episodes_per_s_with_noise_draw": total / (best + noise_s)}
 
@@ -351,12 +353,22 @@ def peer_bench(episodes: int, out: pathlib.Path, check_episodes: int = 8) -> dic
     print(f"  peer,   2 x {episodes} episodes: best of 3 warm {bench['peer']['best_s']:.3f} s, "
           f"{bench['peer']['episodes_per_s']:,.0f} episodes/s ({bench['peer']['episodes_per_s_with_noise_draw']:,.0f} "
           f"with the noise draw, {bench['peer']['noise_draw_s']:.3f} s)", flush=True)
+    bench["check_fast"] = check_peer(check_episodes, "fast")
+    print(f"  check: the fast peer picks the engine's controls on {check_episodes} episodes x "
+          f"{bench['check_fast']['steps']} steps of each condition; largest |dy| " + ", ".join(
+              f"{c} {bench['check_fast'][c]['max_abs_diff_y']:.1e}" for c in ("coupled", "uncoupled")), flush=True)
+    bench["peer_fast"] = time_peer(episodes, variant="fast")
+    print(f"  fast peer, 2 x {episodes} episodes: best of 3 warm {bench['peer_fast']['best_s']:.3f} s, "
+          f"{bench['peer_fast']['episodes_per_s']:,.0f} episodes/s "
+          f"({bench['peer_fast']['episodes_per_s_with_noise_draw']:,.0f} with the noise draw)", flush=True)
     bench["peer_cold"] = peer_cold_process(episodes)
     print(f"  peer, new process, empty Numba cache: first call {bench['peer_cold']['first_call_s']:.2f} s "
           f"(compile ~{bench['peer_cold']['compile_s']:.2f} s), second {bench['peer_cold']['second_call_s']:.3f} s",
           flush=True)
     bench["engine_over_peer"] = bench["engine"]["episodes_per_s"] / bench["peer"]["episodes_per_s"]
-    print(f"  engine/peer (warm episodes/s): {bench['engine_over_peer']:.2f}", flush=True)
+    bench["engine_over_peer_fast"] = bench["engine"]["episodes_per_s"] / bench["peer_fast"]["episodes_per_s"]
+    print(f"  engine/peer (warm episodes/s): {bench['engine_over_peer']:.2f}, engine/fast peer: "
+          f"{bench['engine_over_peer_fast']:.2f}", flush=True)
     io.write_json(out / "peer.json", json.loads(json.dumps(bench)))
     print(f"wrote {out / 'peer.json'}")
     return bench
