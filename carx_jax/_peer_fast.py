@@ -20,6 +20,7 @@ import numpy as np
 from numba import njit, prange
 
 INT32_MAX = 2147483647
+NEAR_DOUBLE = 1e-6  # |discriminant| below this share of its terms' size: treat the pair as maybe real
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -36,8 +37,9 @@ def _newton(c0, c1, c2, c3, r):
 
 @njit(cache=True, error_model="numpy")
 def rising_roots(c0, c1, c2, c3):
-    """The smallest and largest real roots of c0 u^3 + c1 u^2 + c2 u + c3 (c0 > 0), or, with one real
-    root, that root and the real part of the complex pair."""
+    """(largest, smallest, both): the largest and smallest real roots of c0 u^3 + c1 u^2 + c2 u + c3
+    (c0 > 0), ``both`` True; with one real root, that root and the real part of the complex pair, ``both``
+    True only when the discriminant is within round-off of 0 (a near-double root the engine may see)."""
     a = c1 / c0
     b = c2 / c0
     c = c3 / c0
@@ -47,6 +49,7 @@ def rising_roots(c0, c1, c2, c3):
     half_q = 0.5 * qq
     third_p = pp / 3.0
     disc = half_q * half_q + third_p * third_p * third_p
+    near_double = disc <= NEAR_DOUBLE * (half_q * half_q + abs(third_p * third_p * third_p))
     if disc > 0.0:
         sq = math.sqrt(disc)
         big = -half_q - sq if half_q >= 0.0 else -half_q + sq
@@ -65,7 +68,8 @@ def rising_roots(c0, c1, c2, c3):
             phi = math.acos(arg) / 3.0
             r1 = m * math.cos(phi) - a3  # the largest
             r2 = m * math.cos(phi + 2.0 * math.pi / 3.0) - a3  # the smallest
-    return _newton(c0, c1, c2, c3, r1), _newton(c0, c1, c2, c3, r2)
+        near_double = True
+    return _newton(c0, c1, c2, c3, r1), _newton(c0, c1, c2, c3, r2), near_double
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -84,7 +88,7 @@ def _efe(m0, s, q0, w, p, u, kb, goal_mean, ka, kc, e_):
     return ka * (dd * dd) + kb * (q + 1.0) - kc * math.log1p(q) + e_ * u * u
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", inline="always")
 def act(linv, mean, alpha, beta, x0, j, grid, lo, hi, centred, goal_mean, goal_var, eta, scale, v0):
     """(grid index, J at it) from the inverse precision ``linv``."""
     n = grid.shape[0]
@@ -113,22 +117,28 @@ def act(linv, mean, alpha, beta, x0, j, grid, lo, hi, centred, goal_mean, goal_v
     c1 = l0 * p + l1 * 2.0 * w
     c2 = l0 * 2.0 * w + l1 * (q0 + 1.0) - 2.0 * kc * p
     c3 = l0 * (q0 + 1.0) - 2.0 * kc * w
-    r1, r2 = rising_roots(c0, c1, c2, c3)
+    r1, r2, both = rising_roots(c0, c1, c2, c3)
     cell = (hi - lo) / (n - 1)
     ca = _centre(r1, lo, hi, cell)
     cb = _centre(r2, lo, hi, cell)
     base = n - (n + 1) // 2
     best = math.inf
     best_key = INT32_MAX
-    for c in range(12):
+    a_lo = max(ca - 2, 0)
+    a_hi = min(ca + 2, n - 1)
+    for c in range(12):  # the engine's 12 candidates, each distinct grid point scored once
         if c == 0:
             ci = 0
         elif c == 1:
             ci = n - 1
         elif c < 7:
-            ci = min(max(ca + c - 4, 0), n - 1)
+            ci = ca + c - 4
+            if ci <= 0 or ci >= n - 1:
+                continue
         else:
-            ci = min(max(cb + c - 9, 0), n - 1)
+            ci = cb + c - 9
+            if not both or ci <= 0 or ci >= n - 1 or a_lo <= ci <= a_hi:
+                continue
         upper = ci if ci >= base else n - 1 - ci
         at = upper if symmetric else ci
         key = -upper if symmetric else ci
