@@ -5,7 +5,7 @@ for the engine's rounding: the precision's inverse kept by Sherman-Morrison
 rank-one updates (no Cholesky factor, no substitutions), the mean in gain form,
 the moments read off the inverse (q0 = x0' Linv x0, w = (Linv x0)_j, p = Linv_jj),
 and the stationary cubic's rising roots in closed form (Cardano, or the
-trigonometric form for three real roots, then two Newton steps) instead of
+trigonometric form for three real roots, then one Newton step) instead of
 bisection. The candidates are the engine's kind (the grid's ends and +-2 cells
 around each rising root, clipped to the range; with one real root, the real part
 of the complex pair stands in for a second, so that a near-double root is not
@@ -20,12 +20,14 @@ import numpy as np
 from numba import njit, prange
 
 INT32_MAX = 2147483647
+SQRT3_2 = 0.5 * math.sqrt(3.0)
+NEWTON = 1  # Newton steps polishing each closed-form root
 NEAR_DOUBLE = 1e-6  # |discriminant| below this share of its terms' size: treat the pair as maybe real
 
 
 @njit(cache=True, error_model="numpy", inline="always")
 def _newton(c0, c1, c2, c3, r):
-    for _ in range(2):
+    for _ in range(NEWTON):
         f = ((c0 * r + c1) * r + c2) * r + c3
         df = (3.0 * c0 * r + 2.0 * c1) * r + c2
         if df != 0.0:
@@ -53,7 +55,7 @@ def rising_roots(c0, c1, c2, c3):
     if disc > 0.0:
         sq = math.sqrt(disc)
         big = -half_q - sq if half_q >= 0.0 else -half_q + sq
-        aa = math.copysign(abs(big) ** (1.0 / 3.0), big)
+        aa = np.cbrt(big)
         bb = -third_p / aa if aa != 0.0 else 0.0
         r1 = aa + bb - a3
         r2 = -0.5 * (aa + bb) - a3
@@ -66,8 +68,10 @@ def rising_roots(c0, c1, c2, c3):
             arg = 3.0 * qq / (pp * m) if pp != 0.0 else 0.0
             arg = min(max(arg, -1.0), 1.0)
             phi = math.acos(arg) / 3.0
-            r1 = m * math.cos(phi) - a3  # the largest
-            r2 = m * math.cos(phi + 2.0 * math.pi / 3.0) - a3  # the smallest
+            cphi = math.cos(phi)
+            sphi = math.sqrt(max(1.0 - cphi * cphi, 0.0))  # phi in [0, pi/3]
+            r1 = m * cphi - a3  # the largest
+            r2 = m * (-0.5 * cphi - SQRT3_2 * sphi) - a3  # the smallest: m cos(phi + 2 pi / 3)
         near_double = True
     return _newton(c0, c1, c2, c3, r1), _newton(c0, c1, c2, c3, r2), near_double
 
