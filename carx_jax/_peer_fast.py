@@ -7,9 +7,10 @@ the moments read off the inverse (q0 = x0' Linv x0, w = (Linv x0)_j, p = Linv_jj
 and the stationary cubic's rising roots in closed form (Cardano, or the
 trigonometric form for three real roots, then one Newton step) instead of
 bisection. The candidates are the engine's kind (the grid's ends and +-2 cells
-around each rising root, clipped to the range; with one real root, the real part
-of the complex pair stands in for a second, so that a near-double root is not
-missed), scored by J from the moments with the engine's tie rules.
+around each rising root, clipped to the range; with one real root and the
+discriminant within round-off of 0, the real part of the complex pair stands in
+for a second, so that a near-double root is not missed), each distinct grid
+point scored once by J from the moments, with the engine's tie rules.
 """
 
 from __future__ import annotations
