@@ -9,8 +9,8 @@ steps, 120 substeps, both conditions on common noise):
   per condition, timed from outside (the target: under 5 s on 2 cores);
 * the plain per-episode NumPy loop of :mod:`carx_jax.numpy_loop` on a few episodes, and the ratio;
 * float32 against float64: speed and the largest change in the summary statistics;
-* with ``--peer`` only: the Numba peers of the engine's algorithm (:mod:`carx_jax.peer`, the exact and the fast kernel), checked
-  against the engine and timed beside it (``peer.json``);
+* with ``--peer`` only: the Numba peers of the engine's algorithm (:mod:`carx_jax.peer`, the exact
+  and the fast kernel), checked against the engine and timed beside it (``peer.json``);
 * cost against the number of steps; each condition preset alone (``--conditions``); the peak
   resident memory.
 
@@ -255,7 +255,8 @@ def check_peer(episodes: int = 8, variant: str = "exact") -> dict:
         differ = int(np.sum(got["u"] != want["u"]))
         if differ:
             raise RuntimeError(f"carx_jax.peer (variant {variant!r}) chose other controls than the engine in "
-                               f"condition {name!r}: {differ} of {got['u'].size} (episode, step, agent) controls differ")
+                               f"condition {name!r}: {differ} of {got['u'].size} (episode, step, agent) "
+                               "controls differ")
         out[name] = {"controls_compared": int(got["u"].size), "controls_differ": differ,
                      **{f"max_abs_diff_{f}": float(np.max(np.abs(got[f] - want[f]))) for f in ("y", "surprise")}}
     return out
@@ -300,7 +301,8 @@ def time_peer(episodes: int, repeats: int = 3, variant: str = "exact") -> dict:
         runs.append(time.perf_counter() - t0)
     total = episodes * len(cfg.conditions)
     best = min(runs)
-    return {"variant": variant, "episodes_per_condition": episodes, "first_small_call_s": load_s, "warm_s": runs, "best_s": best,
+    return {"variant": variant, "episodes_per_condition": episodes, "first_small_call_s": load_s, "warm_s": runs,
+            "best_s": best,
             "episodes_per_s": total / best, "noise_draw_s": noise_s,
             "episodes_per_s_with_noise_draw": total / (best + noise_s)}
 

@@ -103,6 +103,7 @@ def test_peer_refuses_what_it_does_not_implement():
 def test_the_package_imports_without_numba():
     code = ("import sys; sys.modules['numba'] = None\n"  # as if numba were not installed
             "import carx_jax.peer as p\n"
-            "for v in p.VARIANTS:\n    try:\n        p.kernels(v)\n    except ImportError as e:\n        print('ImportError:', e)\n")
+            "for v in p.VARIANTS:\n"
+            "    try:\n        p.kernels(v)\n    except ImportError as e:\n        print('ImportError:', e)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.count("pip install -e .[bench]") == 2
