@@ -12,8 +12,11 @@ rules (:func:`carx_jax.agent.efe.act`, ``grid_search="stationary"``). Episodes
 run in parallel (``numba.prange``); the kernels live in
 :mod:`carx_jax._peer_numba` and are cached on disk by Numba (``cache=True``).
 
-``carx-jax-bench --peer`` checks it against the engine and times the two side
-by side. Numba is an optional dependency: ``pip install -e .[bench]``.
+``variant="fast"`` runs :mod:`carx_jax._peer_fast` instead: the same algorithm
+written for speed (the precision's inverse by Sherman-Morrison updates, the
+moments read off it, the cubic's roots in closed form), which picks the engine's
+controls but rounds otherwise in the last bits. ``carx-jax-bench --peer`` checks
+both against the engine and times them beside it. Numba is an optional dependency: ``pip install -e .[bench]``.
 """
 
 from __future__ import annotations
