@@ -16,7 +16,8 @@ run in parallel (``numba.prange``); the kernels live in
 written for speed (the precision's inverse by Sherman-Morrison updates, the
 moments read off it, the cubic's roots in closed form), which picks the engine's
 controls but rounds otherwise in the last bits. ``carx-jax-bench --peer`` checks
-both against the engine and times them beside it. Numba is an optional dependency: ``pip install -e .[bench]``.
+both against the engine and times them beside it. Numba is an optional
+dependency: ``pip install -e .[bench]``.
 """
 
 from __future__ import annotations
