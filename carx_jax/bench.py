@@ -338,7 +338,10 @@ def peer_cold_process(episodes: int) -> dict:
 
 def peer_bench(episodes: int, out: pathlib.Path, check_episodes: int = 8) -> dict:
     """``--peer``: check the Numba peer against the engine, then time both (see :mod:`carx_jax.peer`)."""
-    import numba
+    try:
+        import numba
+    except ImportError:
+        raise SystemExit('carx-jax-bench --peer needs numba: pip install -e ".[bench]"') from None
 
     bench = {"device": str(jax.devices()[0]), "xla_devices": len(jax.devices()), "cpu_count": os.cpu_count(),
              "jax": jax.__version__, "numba": numba.__version__, "numba_threads": numba.config.NUMBA_NUM_THREADS}
