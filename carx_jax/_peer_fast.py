@@ -20,6 +20,8 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from carx_jax._peer_numba import fill_memories, plant_step, push, regressor
+
 INT32_MAX = 2147483647
 SQRT3_2 = 0.5 * math.sqrt(3.0)
 NEWTON = 1  # Newton steps polishing each closed-form root
@@ -94,19 +96,26 @@ def _efe(m0, s, q0, w, p, u, kb, goal_mean, ka, kc, e_):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def act(linv, mean, alpha, beta, x0, j, grid, lo, hi, centred, goal_mean, goal_var, eta, scale, v0):
-    """(grid index, J at it) from the inverse precision ``linv``."""
-    n = grid.shape[0]
-    d = x0.shape[0]
-    m0 = 0.0
-    q0 = 0.0
+def inv_quad(linv, mean, x, v):
+    """v = Lambda^-1 x, and (mean . x, x' Lambda^-1 x)."""
+    d = x.shape[0]
+    m = 0.0
+    q = 0.0
     for k in range(d):
         acc = 0.0
         for l in range(d):
-            acc += linv[k, l] * x0[l]
-        v0[k] = acc
-        m0 += mean[k] * x0[k]
-        q0 += x0[k] * acc
+            acc += linv[k, l] * x[l]
+        v[k] = acc
+        m += mean[k] * x[k]
+        q += x[k] * acc
+    return m, q
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def act(linv, mean, alpha, beta, x0, j, grid, lo, hi, centred, goal_mean, goal_var, eta, scale, v0):
+    """(grid index, J at it) from the inverse precision ``linv``."""
+    n = grid.shape[0]
+    m0, q0 = inv_quad(linv, mean, x0, v0)
     s = mean[j]
     w = v0[j]
     p = linv[j, j]
@@ -183,25 +192,12 @@ def episode(noise, phi, gamma, init_state, obs_std, u_min, u_max, grid, centred,
     for i in range(n_agents):
         y[i] = state[i] + obs_std * noise[0, i]
     for step in range(steps):
-        for i in range(n_agents):
-            for h in range(hist):
-                flat[i * hist + h] = yhist[i, h]
-            for h in range(mem_u):
-                flat[n_agents * hist + i * mem_u + h] = uhist[i, h]
+        fill_memories(yhist, uhist, flat, False)
         ln = log_norm[step]
         for i in range(n_agents):
-            for k in range(d):
-                x[k] = flat[gather[i, k]] if features[i, k] else 0.0
+            regressor(flat, gather, features, i, x)
             li = linv[i]
-            r = 0.0
-            loc = 0.0
-            for k in range(d):
-                acc = 0.0
-                for l in range(d):
-                    acc += li[k, l] * x[l]
-                v[k] = acc
-                r += x[k] * acc
-                loc += mean[i, k] * x[k]
+            loc, r = inv_quad(li, mean[i], x, v)
             err = y[i] - loc
             denom = 1.0 + r
             nu = 2.0 * alpha[i]
@@ -221,39 +217,21 @@ def episode(noise, phi, gamma, init_state, obs_std, u_min, u_max, grid, centred,
             alpha[i] += 0.5
             beta[i] += 0.5 * err * err / denom
         for i in range(n_agents):
-            for h in range(hist - 1, 0, -1):
-                yhist[i, h] = yhist[i, h - 1]
-            yhist[i, 0] = y[i]
+            push(yhist, i, y[i])
+        fill_memories(yhist, uhist, flat, True)
         for i in range(n_agents):
-            for h in range(hist):
-                flat[i * hist + h] = yhist[i, h]
-            flat[n_agents * hist + i * mem_u] = 0.0
-            for h in range(1, mem_u):
-                flat[n_agents * hist + i * mem_u + h] = uhist[i, h - 1]
-        for i in range(n_agents):
-            for k in range(d):
-                x[k] = flat[gather[i, k]] if features[i, k] else 0.0
+            regressor(flat, gather, features, i, x)
             index, best = act(linv[i], mean[i], alpha[i], beta[i], x, j, grid, u_min, u_max, centred,
                               goal_mean[i], goal_var[i], eta, scale, v)
             u[i] = grid[index]
             out_efe[step, i] = best
         for i in range(n_agents):
-            for h in range(mem_u - 1, 0, -1):
-                uhist[i, h] = uhist[i, h - 1]
-            uhist[i, 0] = u[i]
+            push(uhist, i, u[i])
             out_u[step, i] = u[i]
             out_y[step, i] = y[i]
         for i in range(n_agents):
             u[i] = min(max(u[i], u_min), u_max)
-        for r1 in range(ns):
-            acc = 0.0
-            for k in range(ns):
-                acc += phi[r1, k] * state[k]
-            for k in range(gamma.shape[1]):
-                acc += gamma[r1, k] * u[k]
-            nxt[r1] = acc
-        for r1 in range(ns):
-            state[r1] = nxt[r1]
+        plant_step(phi, gamma, state, u, nxt)
         for i in range(n_agents):
             out_z[step, i] = state[i]
             y[i] = state[i] + obs_std * noise[step + 1, i]

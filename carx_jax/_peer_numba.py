@@ -194,6 +194,55 @@ def act(chol, mean, alpha, beta, x0, j, grid, lo, hi, centred, iters, goal_mean,
     return index, best
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def fill_memories(yhist, uhist, flat, after_read):
+    """The agents' memories side by side in ``flat`` (outputs, then controls). ``after_read``: the
+    layout for choosing u_k, with 0 in the current control's slot and the older controls behind it."""
+    n_agents, hist = yhist.shape
+    mem_u = uhist.shape[1]
+    for i in range(n_agents):
+        for h in range(hist):
+            flat[i * hist + h] = yhist[i, h]
+        if after_read:
+            flat[n_agents * hist + i * mem_u] = 0.0
+            for h in range(1, mem_u):
+                flat[n_agents * hist + i * mem_u + h] = uhist[i, h - 1]
+        else:
+            for h in range(mem_u):
+                flat[n_agents * hist + i * mem_u + h] = uhist[i, h]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def regressor(flat, gather, features, i, x):
+    """Agent i's regressor from the memories: its own gathered slots, 0 where it has no such feature."""
+    for k in range(x.shape[0]):
+        x[k] = flat[gather[i, k]] if features[i, k] else 0.0
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def push(memory, i, value):
+    """Newest first: shift agent i's memory row by one and put ``value`` in front."""
+    for h in range(memory.shape[1] - 1, 0, -1):
+        memory[i, h] = memory[i, h - 1]
+    memory[i, 0] = value
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def plant_step(phi, gamma, state, u, nxt):
+    """state <- Phi state + Gamma u (linalg.matvec: each product summed left to right, then added)."""
+    ns = state.shape[0]
+    for r1 in range(ns):
+        acc = phi[r1, 0] * state[0]
+        for k in range(1, ns):
+            acc = acc + phi[r1, k] * state[k]
+        acc_u = gamma[r1, 0] * u[0]
+        for k in range(1, gamma.shape[1]):
+            acc_u = acc_u + gamma[r1, k] * u[k]
+        nxt[r1] = acc + acc_u
+    for r1 in range(ns):
+        state[r1] = nxt[r1]
+
+
 @njit(cache=True, error_model="numpy")
 def episode(noise, phi, gamma, init_state, obs_std, u_min, u_max, grid, centred, iters, gather, features, j, hist,
             mem_u, log_norm, alpha0, beta0, sqrt_lambda0, eta, goal_mean, goal_var, scale,
@@ -230,15 +279,10 @@ def episode(noise, phi, gamma, init_state, obs_std, u_min, u_max, grid, centred,
         y[i] = state[i] + obs_std * noise[0, i]
     for step in range(steps):
         # x: the regressors of the memories before y_k enters them
-        for i in range(n_agents):
-            for h in range(hist):
-                flat[i * hist + h] = yhist[i, h]
-            for h in range(mem_u):
-                flat[n_agents * hist + i * mem_u + h] = uhist[i, h]
+        fill_memories(yhist, uhist, flat, False)
         ln = log_norm[step]
         for i in range(n_agents):
-            for k in range(d):
-                x[k] = flat[gather[i, k]] if features[i, k] else 0.0
+            regressor(flat, gather, features, i, x)
             ch = chol[i]
             forward(ch, x, z)
             r = dot(z, z)
@@ -263,41 +307,22 @@ def episode(noise, phi, gamma, init_state, obs_std, u_min, u_max, grid, centred,
             beta[i] = beta[i] + 0.5 * err * err / denom
         # y_k enters the output memory; x0 has 0 in the current control's slot
         for i in range(n_agents):
-            for h in range(hist - 1, 0, -1):
-                yhist[i, h] = yhist[i, h - 1]
-            yhist[i, 0] = y[i]
+            push(yhist, i, y[i])
+        fill_memories(yhist, uhist, flat, True)
         for i in range(n_agents):
-            for h in range(hist):
-                flat[i * hist + h] = yhist[i, h]
-            flat[n_agents * hist + i * mem_u] = 0.0
-            for h in range(1, mem_u):
-                flat[n_agents * hist + i * mem_u + h] = uhist[i, h - 1]
-        for i in range(n_agents):
-            for k in range(d):
-                x[k] = flat[gather[i, k]] if features[i, k] else 0.0
+            regressor(flat, gather, features, i, x)
             index, best = act(chol[i], mean[i], alpha[i], beta[i], x, j, grid, u_min, u_max, centred, iters,
                               goal_mean[i], goal_var[i], eta, scale, f, g, ej, cand)
             u[i] = grid[index]
             out_efe[step, i] = best
         for i in range(n_agents):
-            for h in range(mem_u - 1, 0, -1):
-                uhist[i, h] = uhist[i, h - 1]
-            uhist[i, 0] = u[i]
+            push(uhist, i, u[i])
             out_u[step, i] = u[i]
             out_y[step, i] = y[i]
         # the plant: s' = Phi s + Gamma clip(u) (linalg.matvec, each product summed left to right)
         for i in range(n_agents):
             u[i] = min(max(u[i], u_min), u_max)
-        for r1 in range(ns):
-            acc = phi[r1, 0] * state[0]
-            for k in range(1, ns):
-                acc = acc + phi[r1, k] * state[k]
-            acc_u = gamma[r1, 0] * u[0]
-            for k in range(1, gamma.shape[1]):
-                acc_u = acc_u + gamma[r1, k] * u[k]
-            nxt[r1] = acc + acc_u
-        for r1 in range(ns):
-            state[r1] = nxt[r1]
+        plant_step(phi, gamma, state, u, nxt)
         for i in range(n_agents):
             out_z[step, i] = state[i] + obs_std * 0.0
             y[i] = state[i] + obs_std * noise[step + 1, i]

@@ -215,7 +215,7 @@ def solve(qp: BoxQP, g: Array, lo: Array, hi: Array, iters: int = 16) -> Solutio
       iters: dual active-set steps (static): each adds a bound to the active set or drops one;
         a problem needs about as many as the bounds active at its solution (plus the drops).
         The cost grows as ``iters**2`` (every step reads the rank-one terms so far). On the CPU
-        with jax 0.10.2, counts below 16 compiled to code 4-5x slower than 16 itself (measured:
+        with jax 0.10.2, counts below 16 compiled to code 4-6x slower than 16 itself (measured:
         XLA seems to unroll short loops), so 16 is both the default and the cheapest.
 
     Returns:
