@@ -110,7 +110,7 @@ def zoh_matrices(mass, damping, stiffness, dt):
 
 
 def oracle_plant_step(state, u, *, mass, damping, stiffness, dt, substeps,
-                      u_min, u_max, integrator):
+                      u_min, u_max, integrator, actuated=None):
     """Advance the plant by one agent step (`substeps` substeps of length dt).
 
     state = [z_1..z_n, v_1..v_n];  u (length n) is clamped to [u_min, u_max]
@@ -130,6 +130,8 @@ def oracle_plant_step(state, u, *, mass, damping, stiffness, dt, substeps,
     n = m.shape[0]
     x = np.array(state, dtype=np.float64).copy()
     u = np.clip(np.asarray(u, dtype=np.float64), u_min, u_max)
+    if actuated is not None:  # a mass without a motor gets no force at all
+        u = np.array([ui if a else 0.0 for ui, a in zip(u, actuated)])
 
     if integrator == "verlet":
         lhs = np.eye(n) + 0.5 * dt * (Minv @ C)
@@ -188,21 +190,39 @@ def control_grid(n_grid, u_min, u_max):
     return c + h * (2 * i - (n_grid - 1)).astype(np.float64) / (n_grid - 1)
 
 
-def _regressor(i, y_lags, u_lags, coupled, memory_y, memory_u,
-               memory_other_y):
-    """Regressor for agent i.
+def seen_agents(i, n, coupled, coupling="full"):
+    """The other agents whose memories agent i keeps, in increasing order: every other agent
+    (coupling "full"), agents i - 1 and i + 1 ("neighbours"), or none (uncoupled)."""
+    if not coupled or coupling == "none":
+        return []
+    if coupling == "neighbours":
+        return [j for j in (i - 1, i + 1) if 0 <= j < n]
+    return [j for j in range(n) if j != i]
 
-    y_lags: (L, n) readings, row 0 most recent;  u_lags: (memory_u,) own
-    controls, entry 0 most recent.  Layout: [own y lags, (other agents' y lags
-    in increasing agent order, if coupled), own control lags].
+
+def _regressor(i, y_lags, u_lags, coupled, memory_y, memory_u,
+               memory_other_y, *, coupling="full", other_u=None,
+               memory_other_u=0, active=None):
+    """Regressor for agent i, holding only the slots it uses.
+
+    y_lags: (L, n) readings, row 0 most recent;  u_lags: own controls, entry 0
+    most recent;  other_u: (n, >= memory_other_u) the other agents' control
+    lags, row j for agent j.  Layout: [own y lags, seen agents' y lags in
+    increasing agent order, own control lags (agents with a motor only), seen
+    agents' control lags (those with a motor) in increasing agent order].
     """
     n = y_lags.shape[1]
+    active = [True] * n if active is None else list(active)
+    seen = seen_agents(i, n, coupled, coupling)
     parts = [y_lags[:memory_y, i]]
-    if coupled:
-        for j in range(n):
-            if j != i:
-                parts.append(y_lags[:memory_other_y, j])
-    parts.append(u_lags[:memory_u])
+    for j in seen:
+        parts.append(y_lags[:memory_other_y, j])
+    if active[i]:
+        parts.append(u_lags[:memory_u])
+    if memory_other_u:
+        for j in seen:
+            if active[j]:
+                parts.append(other_u[j, :memory_other_u])
     return np.concatenate(parts)
 
 
@@ -247,8 +267,17 @@ def oracle_episode(noise, *, mass, damping, stiffness, dt, substeps, u_min,
                    u_max, obs_noise_var, integrator, coupled, efe_form,
                    memory_y, memory_u, memory_other_y, alpha0, beta0, lambda0,
                    eta, goal_mean, goal_var, n_grid,
-                   terms=("goal", "variance", "info_gain", "control_prior")):
+                   terms=("goal", "variance", "info_gain", "control_prior"),
+                   coupling="full", memory_other_u=0, actuated=None):
     """Run one episode; return dict of (T, n_agents) float64 arrays.
+
+    coupling: which other agents a coupled agent sees ("full": all,
+    "neighbours": i - 1 and i + 1).  memory_other_u: lags of the seen agents'
+    controls in the regressor; when scoring y_k they are u_{k-1}, u_{k-2}, ...;
+    when choosing u_k the first is the other's u_{k-1} again (it is assumed to
+    hold its last control), then u_{k-1}, u_{k-2}, ...  actuated: per agent,
+    whether its mass has a motor; an agent without one is passive: no control
+    slots of its own, u = 0 always, its prediction and J those of u = 0.
 
     noise: (T+1, n) standard normals; row 0 makes reading y_1 (from the zero
     initial state), row k makes y_{k+1} (after plant step k).
@@ -280,29 +309,34 @@ def oracle_episode(noise, *, mass, damping, stiffness, dt, substeps, u_min,
     goal_mean = np.asarray(goal_mean, dtype=np.float64)
     goal_var = np.asarray(goal_var, dtype=np.float64)
 
-    D = memory_y + ((n - 1) * memory_other_y if coupled else 0) + memory_u
-    L = max(memory_y, memory_other_y if coupled else 0, 1)  # y lags kept
+    active = [True] * n if actuated is None or len(actuated) == 0 else [bool(a) for a in actuated]
+    seen = [seen_agents(i, n, coupled, coupling) for i in range(n)]
+    ou = memory_other_u if any(seen) else 0
+    D = [memory_y + len(seen[i]) * memory_other_y + (memory_u if active[i] else 0)
+         + ou * sum(active[j] for j in seen[i]) for i in range(n)]
+    L = max(memory_y, memory_other_y if any(seen) else 0, 1)  # y lags kept
     u_grid = control_grid(n_grid, u_min, u_max)
-    u_col = D - memory_u  # index of the current-control slot in x(u)
+    u_cols = [memory_y + len(seen[i]) * memory_other_y for i in range(n)]  # current-control slot
     sd = math.sqrt(obs_noise_var)
+    reg = dict(coupling=coupling, memory_other_u=ou, active=active)
 
     # Per-agent beliefs (mu0 = 0, Lambda0 = lambda0 I).
-    mus = [np.zeros(D) for _ in range(n)]
-    Lams = [lambda0 * np.eye(D) for _ in range(n)]
+    mus = [np.zeros(D[i]) for i in range(n)]
+    Lams = [lambda0 * np.eye(D[i]) for i in range(n)]
     alphas = [float(alpha0)] * n
     betas = [float(beta0)] * n
 
     # Memories, row/entry 0 = most recent; all start at zero.
     y_lags = np.zeros((L, n))
-    u_lags = np.zeros((n, max(memory_u, 1)))
+    u_lags = np.zeros((n, max(memory_u, ou, 1)))
 
     plant_kw = dict(mass=mass, damping=damping, stiffness=stiffness, dt=dt,
                     substeps=substeps, u_min=u_min, u_max=u_max,
-                    integrator=integrator)
+                    integrator=integrator, actuated=active)
     state = np.zeros(2 * n)
 
     out = {key: np.zeros((T, n)) for key in
-           ("y", "u", "z", "pred_mean", "pred_var", "surprise", "goal_nll")}
+           ("y", "u", "z", "pred_mean", "pred_var", "surprise", "goal_nll", "efe")}
 
     y = state[:n] + sd * noise[0]
     for k in range(T):  # 0-based row k is the paper's step k+1
@@ -313,7 +347,7 @@ def oracle_episode(noise, *, mass, damping, stiffness, dt, substeps, u_min,
 
             # 2-3. Regressor from the past; surprise with the prior belief.
             x = _regressor(i, y_lags, u_lags[i], coupled, memory_y, memory_u,
-                           memory_other_y)
+                           memory_other_y, other_u=u_lags, **reg)
             q = float(x @ np.linalg.solve(Lam, x))
             loc = float(mu @ x)
             out["surprise"][k, i] = -student_t_logpdf(
@@ -338,16 +372,22 @@ def oracle_episode(noise, *, mass, damping, stiffness, dt, substeps, u_min,
             # 5. Control-time regressor: u takes the first control slot, the
             # older controls shift one place back.
             u_ctrl = np.concatenate([[0.0], u_lags[i][:-1]])
+            # the others' controls when choosing: each holds its last one
+            held = np.concatenate([u_lags[:, :1], u_lags[:, :-1]], axis=1)
             x0 = _regressor(i, y_lags, u_ctrl, coupled, memory_y, memory_u,
-                            memory_other_y)
-            X = np.repeat(x0[None, :], u_grid.shape[0], axis=0)
-            if memory_u > 0:
-                X[:, u_col] = u_grid
+                            memory_other_y, other_u=held, **reg)
             Lam_inv = np.linalg.inv(Lam)
-            J = efe_grid(X, u_grid, mu, Lam_inv, a, b, goal_mean[i],
+            if active[i]:
+                X = np.repeat(x0[None, :], u_grid.shape[0], axis=0)
+                X[:, u_cols[i]] = u_grid
+                grid = u_grid
+            else:  # passive: the one "candidate" is u = 0, which x0 already is
+                X, grid = x0[None, :], np.zeros(1)
+            J = efe_grid(X, grid, mu, Lam_inv, a, b, goal_mean[i],
                          goal_var[i], eta, efe_form, terms)
             j = int(np.argmin(J))  # first minimum: lowest index wins ties
-            u_now[i] = u_grid[j]
+            u_now[i] = grid[j]
+            out["efe"][k, i] = J[j]
             xs = X[j]
             out["pred_mean"][k, i] = float(np.sum(xs * mu))
             out["pred_var"][k, i] = b / (a - 1.0) * (
@@ -418,6 +458,8 @@ def kwargs_from_config(cfg):
         coupled=a.coupled, efe_form=a.efe_form, memory_y=a.memory_y, memory_u=a.memory_u,
         memory_other_y=a.memory_other_y, alpha0=a.alpha0, beta0=a.beta0, lambda0=a.lambda0, eta=a.eta,
         goal_mean=a.goal_mean, goal_var=a.goal_var, n_grid=a.n_grid, terms=a.efe_terms.names(),
+        coupling=getattr(a, "coupling", "full"), memory_other_u=getattr(a, "memory_other_u", 0),
+        actuated=getattr(p, "actuated", None) or None,
     )
 
 

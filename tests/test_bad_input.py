@@ -61,6 +61,11 @@ BAD = [
     (["agent.memory_y=-1"], "agent.memory_y", "-1", "must be an integer >= 0"),
     (["agent.memory_other_y=-2"], "agent.memory_other_y", "-2", "must be an integer >= 0"),
     (["agent.memory_y=0", "agent.memory_u=0", "agent.memory_other_y=0"], "agent.memory_u", "0", "must be an integer >= 1"),
+    (["agent.memory_other_u=-1"], "agent.memory_other_u", "-1", "must be an integer >= 0"),
+    # coupling topology and motors
+    (["agent.coupling=ring"], "agent.coupling", "'ring'", "full, neighbours, none"),
+    (["plant.actuated=[true]"], "plant.actuated", "[True]", "one entry per mass (2, like plant.mass), or []"),
+    (["plant.actuated=[false,false]"], "plant.actuated", "[False, False]", "at least one mass a motor"),
     # per-mass and per-agent lists of the wrong length
     (["plant.stiffness=[1.0]"], "plant.stiffness", "[1.0]", "must have one entry per mass (2, like plant.mass)"),
     (["plant.init_velocity=[0.0,0.0,0.0]"], "plant.init_velocity", "[0.0, 0.0, 0.0]", "one entry per mass (2"),
@@ -69,7 +74,7 @@ BAD = [
     (["agent.goal_var=[1.0]"], "agent.goal_var", "[1.0]", "must have one entry per agent (2"),
     # unknown keys, top level and nested
     (["nokey=1"], "nokey", "1", "unknown key; allowed keys: seed, episodes, steps"),
-    (["+agent.colour=red"], "agent.colour", "'red'", "unknown key; allowed keys in agent: coupled, efe_form"),
+    (["+agent.colour=red"], "agent.colour", "'red'", "unknown key; allowed keys in agent: coupled, coupling, efe_form"),
     (["mc.chunk=100"], "mc.chunk", "100", "unknown key; allowed keys in mc: chunk_size"),
     (["agent.efe_terms.entropy=true"], "agent.efe_terms.entropy", "True", "allowed keys in agent.efe_terms: goal"),
     # unknown names and presets

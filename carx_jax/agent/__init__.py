@@ -106,6 +106,21 @@ def act(spec: AgentSpec, params: AgentParams, beliefs: NormalGamma, x0: Array) -
     return jax.vmap(choose)(beliefs, x0, efe_params)
 
 
+def evaluate(spec: AgentSpec, params: AgentParams, beliefs: NormalGamma, x0: Array, u: Array) -> tuple[Array, ...]:
+    """Each agent's (prediction mean, prediction variance, J) at the control ``u`` (agents,), with the
+    same arithmetic as :func:`act` at its chosen control."""
+    efe_params = EFEParams(goal_mean=params.goal_mean, goal_var=params.goal_var,
+                           eta=jnp.broadcast_to(params.eta, params.goal_mean.shape))
+
+    def one(b, x, p, ui):
+        mom = efe.moments(b, x, spec.memory.control_index)
+        pred_var = b.beta / (b.alpha - 1.0) * (mom.q0 + 2.0 * mom.w * ui + mom.p * ui * ui + 1.0)
+        j = efe.efe_at(mom, ui, b, p, form=spec.efe_form, terms=spec.terms)
+        return mom.m0 + mom.s * ui, pred_var, j
+
+    return jax.vmap(one)(beliefs, x0, efe_params, u)
+
+
 __all__ = [
     "ActInfo",
     "AgentParams",
@@ -116,6 +131,7 @@ __all__ = [
     "act",
     "belief",
     "efe",
+    "evaluate",
     "init",
     "make_params",
     "memory",

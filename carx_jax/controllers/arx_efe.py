@@ -16,7 +16,15 @@ agents also keep the other agents' past outputs in their regressors
 Coupled and uncoupled agents share one program: the program always has the
 coupled regressor layout, and an uncoupled agent's other-agent slots are held at
 exactly 0 by its feature mask (a traced param), so their coefficients keep the
-prior to the bit and every other number is the uncoupled model's.
+prior to the bit and every other number is the uncoupled model's. The coupling
+topology (``agent.coupling``: every other agent, the neighbours i - 1 and i + 1,
+or none) and the other agents' controls (``agent.memory_other_u``) are the same
+kind of mask.
+
+An output without a motor (``drives[i]`` None: the acrobot's shoulder angle) has a
+**passive** agent: it learns and predicts its output like the others (its
+surprise is scored), has no control slots of its own, and never acts; its
+prediction and J are those of u = 0. Inputs no agent drives get 0.
 """
 
 from __future__ import annotations
@@ -34,6 +42,7 @@ from carx_jax.types import Array
 
 NAME = "arx_efe"
 EFE_FORMS = ("paper", "legacy")
+COUPLINGS = ("full", "neighbours", "none")
 GRID_SEARCHES = ("full", "stationary")
 
 
@@ -59,10 +68,12 @@ class AgentConfig:
     """
 
     coupled: bool = True
+    coupling: str = "full"
     efe_form: str = "paper"
     memory_y: int = 2
     memory_u: int = 2
     memory_other_y: int = 2
+    memory_other_u: int = 0
     alpha0: float = 2.0
     beta0: float = 3.0
     lambda0: float = 1.0
@@ -79,6 +90,8 @@ class AgentConfig:
         # The current control must be a regressor, or the EFE could not depend on it.
         checks.int_at_least("agent.memory_u", self.memory_u, 1)
         checks.int_at_least("agent.memory_other_y", self.memory_other_y, 0)
+        checks.choice("agent.coupling", self.coupling, COUPLINGS)
+        checks.int_at_least("agent.memory_other_u", self.memory_other_u, 0)
         checks.positive("agent.alpha0", self.alpha0)
         if not self.alpha0 > 1:
             # beta/(alpha-1) is the predictive variance scale; it needs alpha > 1.
@@ -97,6 +110,23 @@ class AgentConfig:
                 "must turn on at least one term (with none, every control has the same EFE and the agent always "
                 "takes u_min)",
             )
+
+
+    @property
+    def topology(self) -> str:
+        """The coupling in effect: ``coupling``, or none when ``coupled`` is false (an uncoupled
+        condition stays uncoupled whatever the run's ``agent.coupling``; ``memory_other_y`` and
+        ``memory_other_u`` then go unused)."""
+        return self.coupling if self.coupled else "none"
+
+    def sees(self, n_agents: int) -> np.ndarray:
+        """(agents, agents) bool: agent i keeps agent j's memories (the diagonal is False)."""
+        i, j = np.indices((n_agents, n_agents))
+        if self.topology == "full":
+            return i != j
+        if self.topology == "neighbours":
+            return np.abs(i - j) == 1
+        return np.zeros((n_agents, n_agents), bool)
 
 
 class Params(NamedTuple):
@@ -132,28 +162,31 @@ class Info(NamedTuple):
 def spec_of(settings: AgentConfig, n_agents: int, u_limits: tuple[float, float], *, coupled: bool) -> agent.AgentSpec:
     """The static spec of an agent group with the given regressor layout."""
     mem = memory.MemorySpec(n_agents=n_agents, memory_y=settings.memory_y, memory_u=settings.memory_u,
-                            memory_other_y=settings.memory_other_y, coupled=coupled)
+                            memory_other_y=settings.memory_other_y, coupled=coupled,
+                            memory_other_u=settings.memory_other_u)
     return agent.AgentSpec(memory=mem, n_grid=settings.n_grid, efe_form=settings.efe_form,
                            terms=settings.efe_terms.names(), grid_search=settings.grid_search, u_limits=u_limits)
 
 
-def feature_mask(settings: AgentConfig, n_agents: int) -> np.ndarray:
-    """(agents, D) bool over the coupled layout: the slots an agent of ``settings`` uses."""
+def feature_mask(settings: AgentConfig, n_agents: int, active=None) -> np.ndarray:
+    """(agents, D) bool over the coupled layout: the slots an agent of ``settings`` uses; ``active``
+    (agents,) bool: which agents have a motor (default: all)."""
     layout = spec_of(settings, n_agents, (-1.0, 1.0), coupled=True).memory
-    return np.ones((layout.n_agents, layout.dim), bool) if settings.coupled else layout.own_features()
+    return layout.features(settings.sees(n_agents), active)
 
 
 def _limits(ctx: controllers.Context) -> tuple[float, float]:
     sig = ctx.signals
-    passive = [i for i, d in enumerate(sig.drives) if d is None]
-    if passive:
-        raise checks.ConfigError(ctx.where, NAME, f"outputs {passive} have no motor: the {NAME} controller needs one "
-                                 "input per output (passive agents are not supported yet)")
-    if list(sig.drives) != list(range(sig.n_outputs)) or sig.n_inputs != sig.n_outputs:
-        raise checks.ConfigError(ctx.where, NAME, "needs agent i to drive input i (one input per output)")
-    if len(set(sig.u_min)) != 1 or len(set(sig.u_max)) != 1:
-        raise checks.ConfigError(ctx.where, NAME, "needs the same control limits on every input (one grid)")
-    return float(sig.u_min[0]), float(sig.u_max[0])
+    driven = [d for d in sig.drives if d is not None]
+    if not driven:
+        raise checks.ConfigError(ctx.where, NAME, "the plant's outputs have no motor at all: nothing to control")
+    if len(set(driven)) != len(driven):
+        raise checks.ConfigError(ctx.where, NAME, f"needs a different input for every output (drives: "
+                                 f"{list(sig.drives)})")
+    lo, hi = {sig.u_min[d] for d in driven}, {sig.u_max[d] for d in driven}
+    if len(lo) != 1 or len(hi) != 1:
+        raise checks.ConfigError(ctx.where, NAME, "needs the same control limits on every driven input (one grid)")
+    return float(lo.pop()), float(hi.pop())
 
 
 def build(settings: AgentConfig, ctx: controllers.Context) -> controllers.Controller:
@@ -164,11 +197,20 @@ def build(settings: AgentConfig, ctx: controllers.Context) -> controllers.Contro
     spec = spec_of(settings, n, _limits(ctx), coupled=True)
     mspec = spec.memory
     dtype = jnp.dtype(ctx.dtype)
+    drives = ctx.signals.drives
+    active = np.asarray([d is not None for d in drives])
+    passive = not active.all()
+    identity = list(drives) == list(range(ctx.signals.n_inputs))  # agent i drives input i, every input driven
+    n_inputs = ctx.signals.n_inputs
+    acting = np.flatnonzero(active)
+    targets = np.asarray([drives[i] for i in acting], dtype=np.int64)
+    hold_others = mspec.memory_other_u > 0
+    j = mspec.control_index
     table = [belief.student_t_log_norm(settings.alpha0 + 0.5 * k) for k in range(ctx.steps)]
     params = Params(  # host arrays: building a controller (and checking a config) runs nothing on a device
         agent=agent.make_params(settings, dtype),
         log_norm=np.asarray(table, dtype=dtype),
-        features=feature_mask(settings, n),
+        features=feature_mask(settings, n, active),
     )
 
     def init(params: Params, y0: Array) -> State:
@@ -184,13 +226,24 @@ def build(settings: AgentConfig, ctx: controllers.Context) -> controllers.Contro
         x = regressors(params, state.mem)
         beliefs, surprise = agent.update(state.beliefs, x, y, jnp.asarray(params.log_norm)[state.k])
         yhist = memory.push(state.mem.yhist, y)
-        x0 = regressors(params, memory.Memory(yhist, memory.push(state.mem.uhist, zeros)))
+        if hold_others:  # the others' current-control slots hold their last control; the own one is 0
+            x0 = regressors(params, memory.Memory(yhist, memory.push(state.mem.uhist, state.mem.uhist[:, 0])))
+            x0 = x0.at[:, j].set(0.0)
+        else:
+            x0 = regressors(params, memory.Memory(yhist, memory.push(state.mem.uhist, zeros)))
         u, act = agent.act(spec, params.agent, beliefs, x0)
+        pred_mean, pred_var, efe_u = act.pred_mean, act.pred_var, act.efe
+        if passive:  # a passive agent never acts: its prediction and J are those of u = 0
+            at_zero = agent.evaluate(spec, params.agent, beliefs, x0, jnp.zeros_like(u))
+            u = jnp.where(active, u, zeros)
+            pred_mean, pred_var, efe_u = (jnp.where(active, a, b) for a, b in zip(
+                (pred_mean, pred_var, efe_u), at_zero))
         nxt = State(beliefs=beliefs, mem=memory.Memory(yhist, memory.push(state.mem.uhist, u)), k=state.k + 1)
-        return nxt, u, Info(pred_mean=act.pred_mean, pred_var=act.pred_var, surprise=surprise, efe=act.efe)
+        u_in = u if identity else jnp.zeros((n_inputs,), u.dtype).at[targets].set(u[acting])
+        return nxt, u_in, Info(pred_mean=pred_mean, pred_var=pred_var, surprise=surprise, efe=efe_u)
 
     field = jax.ShapeDtypeStruct((n,), dtype)
-    return controllers.Controller(name=NAME, init=init, step=step, params=params, layout=(spec, ctx.steps, ctx.dtype),
+    return controllers.Controller(name=NAME, init=init, step=step, params=params, layout=(spec, ctx.steps, ctx.dtype, tuple(drives), n_inputs),
                                   summary_fields=("surprise",), info={f: field for f in Info._fields})
 
 

@@ -8,7 +8,11 @@ i-1 (mass 0 is the wall) by spring k_i and damper c_i:
 and C likewise from c. State order is ``[z_1..z_n, v_1..v_n]``; agent i pushes
 mass i (input i) and reads its position (output i) plus Gaussian noise; ``w``
 is an optional process noise: zero-mean Gaussian forces of variance
-``process_noise_var`` on each mass, held over an agent step.
+``process_noise_var`` on each mass, held over an agent step. ``actuated``
+(default: every mass) says which masses have a motor; a mass without one has a
+passive agent (it reads and predicts its position and never acts), and its
+force input is exactly 0 whatever a controller sends (the process noise still
+pushes it: it is a disturbance, not the motor).
 
 The plant is linear, so every integrator here is an affine map per substep,
 ``s' = A s + B u``, and ``substeps`` of them with the control held compose into
@@ -66,6 +70,7 @@ class MSDConfig:
     u_max: float = 1.0
     obs_noise_var: float = 1e-5
     process_noise_var: float = 0.0
+    actuated: tuple[bool, ...] = ()  # per mass: has a motor; empty: every mass
 
     def __post_init__(self):
         checks.choice("plant.name", self.name, (NAME,))
@@ -86,6 +91,15 @@ class MSDConfig:
             raise checks.ConfigError("plant.u_min", self.u_min, f"must be < plant.u_max ({self.u_max})")
         checks.nonneg("plant.obs_noise_var", self.obs_noise_var)
         checks.nonneg("plant.process_noise_var", self.process_noise_var)
+        if self.actuated:
+            checks.length("plant.actuated", self.actuated, n, f"mass ({n}, like plant.mass), or [] for every mass")
+            if not any(self.actuated):
+                raise checks.ConfigError("plant.actuated", list(self.actuated), "must give at least one mass a motor")
+
+    @property
+    def motors(self) -> tuple[bool, ...]:
+        """Per mass: whether it has a motor."""
+        return tuple(bool(a) for a in self.actuated) if self.actuated else (True,) * self.n_masses
 
     @property
     def n_masses(self) -> int:
@@ -98,7 +112,8 @@ class MSDConfig:
 
     def static(self) -> tuple:
         """Everything about this plant that decides the compiled code."""
-        return (NAME, self.integrator, self.substeps, self.n_masses, self.process_noise_var > 0)
+        return (NAME, self.integrator, self.substeps, self.n_masses, self.process_noise_var > 0,
+                self.motors if not all(self.motors) else None)
 
     def linear_model(self) -> plants.LinearModel:
         """The exact map over one agent step (host NumPy), for known-model controllers."""
@@ -109,7 +124,7 @@ class MSDConfig:
         return plants.Signals(
             outputs=tuple(f"mass {i + 1}" for i in range(n)),
             inputs=tuple(f"force {i + 1}" for i in range(n)),
-            drives=tuple(range(n)),
+            drives=tuple(i if m else None for i, m in enumerate(self.motors)),
             u_min=(float(self.u_min),) * n,
             u_max=(float(self.u_max),) * n,
             step_seconds=self.step_seconds,
@@ -376,6 +391,7 @@ def linear_model(plant: MSDConfig) -> plants.LinearModel:
     gn = np.linalg.matrix_power(g, plant.substeps)
     phi, gamma = gn[:2 * n, :2 * n], gn[:2 * n, 2 * n:]
     w = gamma * np.sqrt(plant.process_noise_var) if plant.process_noise_var > 0 else np.zeros((2 * n, 0))
+    gamma = gamma * np.asarray(plant.motors, float)  # an input without a motor moves nothing
     return plants.LinearModel(phi=phi, gamma=gamma, c=np.eye(n, 2 * n),
                               x0=np.asarray(plant.init_position + plant.init_velocity, float), w_gamma=w,
                               obs_noise_var=float(plant.obs_noise_var))
@@ -387,7 +403,11 @@ def build(cfg: MSDConfig, dtype) -> plants.Plant:
     signals = cfg.signals()
     noisy = signals.disturbances > 0
 
+    motors = None if all(cfg.motors) else np.asarray(cfg.motors)
+
     def step_fn(constants: MSDStep, state: Array, u: Array, w: Array | None) -> Array:
+        if motors is not None:  # a mass without a motor gets no force from the controller, exactly
+            u = jnp.where(motors, jnp.clip(u, constants.u_min, constants.u_max), jnp.zeros_like(u))
         return step(constants, state, u, w if noisy else None)
 
     return plants.Plant(
