@@ -23,6 +23,9 @@ def episode(noise: np.ndarray, cfg) -> dict[str, np.ndarray]:
     controls, readings and surprises, (steps, agents) each."""
     plant, ag = cfg.plant, cfg.agent
     n, steps = len(plant.mass), noise.shape[0] - 1
+    if ag.topology == "neighbours" or ag.memory_other_u or not all(plant.motors):
+        raise NotImplementedError("the NumPy loop runs the paper's agents only (coupling full or none, "
+                                  "memory_other_u = 0, a motor on every mass)")
     others = n - 1 if ag.coupled else 0
     d = ag.memory_y + others * ag.memory_other_y + ag.memory_u
     j = d - ag.memory_u  # the current control's slot

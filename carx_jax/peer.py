@@ -70,6 +70,9 @@ def problem(cfg, name: str) -> dict:
     settings = cfg.settings(name)
     if settings.grid_search != "stationary" or set(settings.efe_terms.names()) != set(efe.TERMS):
         raise NotImplementedError("carx_jax.peer runs grid_search='stationary' with every EFE term on only")
+    if settings.topology == "neighbours" or settings.memory_other_u or not all(cfg.plant.motors):
+        raise NotImplementedError("carx_jax.peer runs the paper's agents only (coupling full or none, "
+                                  "memory_other_u = 0, a motor on every mass)")
     plant = plants.build(cfg.plant, np.float64)
     ctx = cfg.context(name)
     controllers.build(cond.controller, settings, ctx)  # the engine's own checks of the settings

@@ -1,6 +1,7 @@
 """The ``pid`` controller: one discrete PID per output on the position error, a model-free baseline.
 
-Agent i reads output i and drives input ``drives[i]``. With e_k = m*_i - y_k (the
+Agent i reads output i and drives input ``drives[i]`` (an output without a motor gets no PID, and an
+input no output drives gets 0). With e_k = m*_i - y_k (the
 task's goal mean), dt the seconds of one agent step and the integral I_0 = 0,
 one step is
 
@@ -89,33 +90,41 @@ def per_output(name: str, values, n: int, where: str) -> tuple[float, ...]:
     return values
 
 
-def _drives(ctx: controllers.Context) -> np.ndarray:
+def _drives(ctx: controllers.Context) -> tuple[np.ndarray, np.ndarray]:
+    """(outputs with a motor, the inputs they drive); an output without one gets no PID."""
     sig = ctx.signals
-    passive = [i for i, d in enumerate(sig.drives) if d is None]
-    if passive:
-        raise checks.ConfigError(ctx.where, NAME, f"outputs {passive} have no motor: the {NAME} controller needs "
-                                 "one input per output (passive agents are not supported)")
-    if len(set(sig.drives)) != len(sig.drives):
+    acting = [i for i, d in enumerate(sig.drives) if d is not None]
+    if not acting:
+        raise checks.ConfigError(ctx.where, NAME, "the plant's outputs have no motor at all: nothing to control")
+    driven = [sig.drives[i] for i in acting]
+    if len(set(driven)) != len(driven):
         raise checks.ConfigError(ctx.where, NAME, f"needs a different input for every output (drives: "
                                  f"{list(sig.drives)})")
-    return np.asarray(sig.drives, dtype=np.int64)
+    return np.asarray(acting, dtype=np.int64), np.asarray(driven, dtype=np.int64)
+
+
+def _per_output(n: int, acting: np.ndarray, values: np.ndarray, dtype) -> np.ndarray:
+    out = np.zeros(n, dtype)
+    out[acting] = values
+    return out
 
 
 def build(settings: PIDConfig, ctx: controllers.Context) -> controllers.Controller:
     """The PIDs of ``settings`` for the plant and goal of ``ctx`` (host NumPy params: nothing runs)."""
     sig = ctx.signals
     n = sig.n_outputs
-    drives = _drives(ctx)
+    acting, drives = _drives(ctx)
     gains = {g: per_output(g, getattr(settings, g), n, ctx.where) for g in GAINS}
     dtype = np.dtype(ctx.dtype)
     params = Params(
         **{g: np.asarray(v, dtype) for g, v in gains.items()},
         goal=np.asarray(ctx.goal_mean, dtype),
-        lo=np.asarray(sig.u_min, dtype)[drives],
-        hi=np.asarray(sig.u_max, dtype)[drives],
+        lo=_per_output(n, acting, np.asarray(sig.u_min, dtype)[drives], dtype),
+        hi=_per_output(n, acting, np.asarray(sig.u_max, dtype)[drives], dtype),
         dt=np.asarray(sig.step_seconds, dtype),
     )
     n_inputs = sig.n_inputs
+    passive = len(acting) < n  # outputs without a motor: their PID runs and is dropped
 
     def init(params: Params, y0: Array) -> State:
         return State(integral=jnp.zeros_like(y0), y_prev=y0)
@@ -128,7 +137,7 @@ def build(settings: PIDConfig, ctx: controllers.Context) -> controllers.Controll
         hold = ((v > params.hi) & (error > 0)) | ((v < params.lo) & (error < 0))
         integral = jnp.where(hold, state.integral, integrated)
         per_agent = jnp.clip(rest + params.ki * integral, params.lo, params.hi)
-        u = jnp.zeros((n_inputs,), per_agent.dtype).at[drives].set(per_agent)
+        u = jnp.zeros((n_inputs,), per_agent.dtype).at[drives].set(per_agent[acting] if passive else per_agent)
         return State(integral=integral, y_prev=y), u, Info(error=error, integral=integral)
 
     field = jax.ShapeDtypeStruct((n,), jnp.dtype(dtype))
