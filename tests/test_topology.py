@@ -157,3 +157,13 @@ def test_shared_controls_and_neighbours_presets_run_side_by_side():
     surprise = {k: np.asarray(r.summaries["mean_surprise"]) for k, r in res.items()}
     assert all(np.all(np.isfinite(v)) for v in surprise.values())
     assert not np.array_equal(surprise["coupled"], surprise["shared_controls"])
+
+
+
+def test_pid_skips_an_output_without_a_motor():
+    cfg = carx_jax.load_config(["experiment=baselines_chain3", "plant.actuated=[false,true,true]", "steps=40",
+                                "conditions=[pid_chain3]"])
+    noise = np.random.default_rng(8).standard_normal((2, 41, 3))
+    u = carx_jax.rollout_condition(cfg, "pid_chain3", noise)["u"]
+    assert np.all(u[..., 0] == 0.0)
+    assert np.all(np.any(u[..., 1:] != 0.0, axis=1))
