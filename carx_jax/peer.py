@@ -68,7 +68,7 @@ def problem(cfg, name: str) -> dict:
         raise NotImplementedError(f"carx_jax.peer runs the arx_efe controller only (condition {name!r}: "
                                   f"{cond.controller})")
     settings = cfg.settings(name)
-    if settings.grid_search != "stationary" or set(settings.efe_terms.names()) != set(efe.TERMS):
+    if settings.search != "stationary" or set(settings.efe_terms.names()) != set(efe.TERMS):
         raise NotImplementedError("carx_jax.peer runs grid_search='stationary' with every EFE term on only")
     if settings.topology == "neighbours" or settings.memory_other_u or not all(cfg.plant.motors):
         raise NotImplementedError("carx_jax.peer runs the paper's agents only (coupling full or none, "

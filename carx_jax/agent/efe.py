@@ -312,6 +312,69 @@ def candidate_indices(coef: Array, lo: Array, hi: Array, n: int, rising_only: bo
     return jnp.clip(jnp.concatenate(out), 0, n - 1)
 
 
+def _cubic_roots(coef: Array, lo: float, hi: float, rising_only: bool, iters: int = 10,
+                 polish: int = 5) -> list[tuple[Array, Array]]:
+    """The real roots of the cubic in [lo, hi] to full precision, one per monotone piece:
+    ``[(root, found)]``. Each piece (split at the derivative's roots, as in
+    :func:`candidate_indices`) is bracketed and bisected ``iters`` times, then polished by
+    ``polish`` Newton steps kept inside the final bracket (a step leaving it bisects instead).
+    ``rising_only`` searches only the pieces where the cubic rises (see candidate_indices)."""
+    c = tuple(coef[k] for k in range(4))
+    da, db, dc = 3.0 * c[0], 2.0 * c[1], c[2]
+    disc = db * db - 4.0 * da * dc
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    qq = -0.5 * (db + jnp.where(db >= 0, sq, -sq))
+    r1 = jnp.where(disc >= 0, qq / da, lo)
+    r2 = jnp.where(disc >= 0, dc / qq, lo)
+    r1, r2 = (jnp.clip(jnp.nan_to_num(r, nan=lo, posinf=hi, neginf=lo), lo, hi) for r in (r1, r2))
+    c_lo, c_hi = jnp.minimum(r1, r2), jnp.maximum(r1, r2)
+    pieces = [(jnp.full_like(c_lo, lo), c_lo), (c_lo, c_hi), (c_hi, jnp.full_like(c_hi, hi))]
+    out = []
+    for a, b in pieces[::2] if rising_only else pieces:
+        f_a = _horner(coef, a)
+        found = f_a * _horner(coef, b) <= 0.0
+        rising = f_a <= 0.0
+        for _ in range(iters):
+            mid = 0.5 * (a + b)
+            go_right = (_horner(coef, mid) <= 0.0) == rising
+            a, b = jax.lax.select(go_right, mid, a), jax.lax.select(go_right, b, mid)
+        x = 0.5 * (a + b)
+        for _ in range(polish):
+            fx = _horner(coef, x)
+            go_right = (fx <= 0.0) == rising
+            a, b = jax.lax.select(go_right, x, a), jax.lax.select(go_right, b, x)
+            newton = x - fx / ((da * x + db) * x + dc)
+            inside = (newton >= a) & (newton <= b)  # NaN (a zero slope) is not inside
+            x = jnp.where(inside, newton, 0.5 * (a + b))
+        out.append((jnp.where(found, x, lo), found))
+    return out
+
+
+def exact_choice(mom: Moments, coef: Array, limits, belief, params: EFEParams, form, terms, symmetric,
+                 rising_only: bool) -> tuple[Array, Array]:
+    """(J, u) of the exact minimiser of J on [u_min, u_max]: the limits and J's stationary points
+    (the cubic's real roots) scored, the lowest J kept, the smaller u on a tie.
+
+    While J is exactly symmetric the candidates are 0, u_max and the positive stationary point
+    (each mirror has the same J in exact arithmetic, not always in round-off), ties go to the
+    largest, and the answer is -u: the smaller of the two mirror minimisers, as the grid's
+    lowest index.
+    """
+    lo, hi = _concrete(limits[0], "u_min"), _concrete(limits[1], "u_max")
+    roots = [r for r, _ in _cubic_roots(coef, lo, hi, rising_only)]
+    ends = [jnp.full_like(roots[0], lo), jnp.full_like(roots[0], hi)]
+    # Symmetric J (mu_j = w = 0, so the cubic is c3 u^3 + c1 u): its stationary points are
+    # exactly 0 and +-sqrt(-c1/c3). A root-finder would return 0 as some +-1e-17 and move
+    # the agent off the exact zeros that keep J symmetric; here 0 is 0.
+    pos = jnp.sqrt(jnp.clip(jnp.nan_to_num(-coef[2] / coef[0], nan=0.0, posinf=0.0, neginf=0.0), 0.0, hi * hi))
+    zero = jnp.zeros_like(roots[0])
+    sym = [zero, ends[1], jnp.minimum(pos, hi)] + [zero] * (len(roots) - 1)
+    at = jnp.where(symmetric, jnp.stack(sym), jnp.stack(ends + roots))
+    values = efe_at(mom, at, belief, params, form=form, terms=terms)
+    best, key = lowest_index_min(values, jnp.where(symmetric, -at, at))  # ties: the smaller key, which is u
+    return best, jnp.where(key == 0.0, jnp.zeros_like(key), key)  # +0, never -0 (the key of 0 is -0)
+
+
 def act(
     belief: ng.NormalGamma,
     x0: Array,
@@ -329,6 +392,8 @@ def act(
     ``search="full"`` scores every grid point; ``"stationary"`` scores only the
     candidates of :func:`candidate_indices` (the ends and the cells around J's
     stationary points) with the same per-point arithmetic, and picks the same point.
+    ``"exact"`` drops the grid: the exact minimiser on [u_min, u_max] (:func:`exact_choice`;
+    ``index`` is then -1).
     """
     mom = moments(belief, x0, j)
     u_min, u_max = limits
@@ -346,8 +411,14 @@ def act(
         rising_only = "variance" in terms
         cand = candidate_indices(coef, _concrete(u_min, "u_min"), _concrete(u_max, "u_max"), n, rising_only)
         best, index = choose_candidate(mom, cand, limits, n, belief, params, form, terms, symmetric)
+    elif search == "exact":
+        coef = stationary_cubic(mom, belief, params, form=form, terms=terms)
+        best, u = exact_choice(mom, coef, limits, belief, params, form, terms, symmetric, "variance" in terms)
+        pred_var = belief.beta / (belief.alpha - 1.0) * (mom.q0 + 2.0 * mom.w * u + mom.p * u * u + 1.0)
+        index = jnp.asarray(-1, jnp.int32)
+        return u, ActInfo(index=index, pred_mean=mom.m0 + mom.s * u, pred_var=pred_var, efe=best)
     else:
-        raise ValueError(f"agent.grid_search = {search!r}: must be one of full, stationary")
+        raise ValueError(f"agent.grid_search = {search!r}: must be one of full, stationary, exact")
     u = grid_value(index, u_min, u_max, n, dtype=mom.m0.dtype)  # the very number that was scored
     pred_var = belief.beta / (belief.alpha - 1.0) * (mom.q0 + 2.0 * mom.w * u + mom.p * u * u + 1.0)
     return u, ActInfo(index=index, pred_mean=mom.m0 + mom.s * u, pred_var=pred_var, efe=best)

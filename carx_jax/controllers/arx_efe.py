@@ -44,6 +44,7 @@ NAME = "arx_efe"
 EFE_FORMS = ("paper", "legacy")
 COUPLINGS = ("full", "neighbours", "none")
 GRID_SEARCHES = ("full", "stationary")
+OPTIMIZERS = ("stationary", "grid", "exact")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,6 +83,7 @@ class AgentConfig:
     goal_var: tuple[float, ...] = (1.0, 1.0)
     n_grid: int = 999
     grid_search: str = "stationary"
+    optimizer: str = "stationary"
     efe_terms: EFETerms = dataclasses.field(default_factory=EFETerms)
 
     def __post_init__(self):
@@ -103,6 +105,10 @@ class AgentConfig:
         checks.each("agent.goal_var", self.goal_var, checks.positive)
         checks.int_at_least("agent.n_grid", self.n_grid, 2)
         checks.choice("agent.grid_search", self.grid_search, GRID_SEARCHES)
+        checks.choice("agent.optimizer", self.optimizer, OPTIMIZERS)
+        if self.optimizer == "exact" and self.grid_search == "full":
+            raise checks.ConfigError("agent.grid_search", self.grid_search,
+                                     "must be stationary with agent.optimizer = exact (which uses no grid)")
         if not self.efe_terms.names():
             raise checks.ConfigError(
                 "agent.efe_terms",
@@ -111,6 +117,14 @@ class AgentConfig:
                 "takes u_min)",
             )
 
+
+    @property
+    def search(self) -> str:
+        """How :func:`carx_jax.agent.efe.act` picks u: full (the whole grid), stationary (the grid
+        points beside J's stationary points: the same choice) or exact (no grid)."""
+        if self.optimizer == "exact":
+            return "exact"
+        return "full" if self.optimizer == "grid" else self.grid_search
 
     @property
     def topology(self) -> str:
@@ -165,7 +179,7 @@ def spec_of(settings: AgentConfig, n_agents: int, u_limits: tuple[float, float],
                             memory_other_y=settings.memory_other_y, coupled=coupled,
                             memory_other_u=settings.memory_other_u)
     return agent.AgentSpec(memory=mem, n_grid=settings.n_grid, efe_form=settings.efe_form,
-                           terms=settings.efe_terms.names(), grid_search=settings.grid_search, u_limits=u_limits)
+                           terms=settings.efe_terms.names(), grid_search=settings.search, u_limits=u_limits)
 
 
 def feature_mask(settings: AgentConfig, n_agents: int, active=None) -> np.ndarray:
