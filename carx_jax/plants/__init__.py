@@ -96,7 +96,7 @@ class Entry(NamedTuple):
 
 REGISTRY: dict[str, Entry] = {}
 #: Modules that register the plants shipped with carx-jax (imported on first use).
-BUILTIN = ("carx_jax.plants.msd",)
+BUILTIN = ("carx_jax.plants.msd", "carx_jax.plants.double_pendulum")
 
 
 def register(name: str, config: type, build: Callable[[Any, Any], Plant], preset: str | None = None) -> None:
