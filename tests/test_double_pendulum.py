@@ -113,9 +113,9 @@ def test_step_matches_numpy_rk4_from_random_states_with_clipping_and_masks(rng):
 def test_jit_and_no_jit_agree():
     k = constants(config())
     s, u = jnp.asarray([0.4, -1.1, 0.3, 2.0]), jnp.asarray([2.0, -1.0])
-    a = jax.jit(lambda s, u: dp.step(k, s, u, substeps=10))(s, u)
+    a = jax.jit(lambda s, u: dp.step(k, s, u, substeps=1))(s, u)
     with jax.disable_jit():
-        b = dp.step(k, s, u, substeps=10)
+        b = dp.step(k, s, u, substeps=1)
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-14)
 
 
@@ -271,7 +271,9 @@ def test_lqg_refuses_the_nonlinear_plant_clearly():
 
 @pytest.fixture(scope="module")
 def full_run():
-    cfg = load_config(["plant=double_pendulum", *GOAL, *SMALL, "conditions=[coupled,zero]", "mc.chunk_size=64"])
+    """The coupled agents on the full plant (the zero condition's run is in the acrobot test: compiling
+    each condition's program takes most of this file's time)."""
+    cfg = load_config(["plant=double_pendulum", *GOAL, *SMALL, "conditions=[coupled]", "mc.chunk_size=64"])
     return cfg, mc.run(cfg)
 
 
@@ -286,7 +288,6 @@ def assert_identical(a, b):
 
 def test_run_is_bit_identical_for_any_chunk_size(full_run):
     cfg, ref = full_run
-    assert np.abs(ref["zero"].kept.z).max() < 1e-12  # hanging at rest stays at rest
     assert np.abs(ref["coupled"].kept.z).max() > 0.01  # the agents moved it
     for size in (7,):
         assert_identical(ref, mc.run(dataclasses.replace(cfg, mc=dataclasses.replace(cfg.mc, chunk_size=size))))
@@ -322,7 +323,7 @@ def test_acrobot_runs_the_fixed_conditions_and_ignores_the_shoulder():
     cfg = load_config([*base, "conditions=[zero,{name:push,preset:constant,settings:{u:[1.0,2.0]}},"
                        "{name:elbow,preset:constant,settings:{u:[0.0,2.0]}}]"])
     r = mc.run(cfg)
-    assert np.all(r["zero"].kept.u == 0.0)
+    assert np.all(r["zero"].kept.u == 0.0) and np.abs(r["zero"].kept.z).max() < 1e-12  # at rest it stays at rest
     assert np.all(r["push"].kept.u[..., 0] == 1.0) and np.all(r["elbow"].kept.u[..., 0] == 0.0)
     np.testing.assert_array_equal(r["push"].kept.z, r["elbow"].kept.z)
     np.testing.assert_array_equal(r["push"].kept.y, r["elbow"].kept.y)

@@ -53,8 +53,9 @@ rad, ``experiment=double_pendulum``):
 * an agent step of ``dt * substeps = 0.01 * 10 = 0.1`` s, short against the
   faster mode (9 agent steps per period), and RK4 substeps of 0.01 s, whose
   error over 10 s of half-radian swings is ~1e-6 rad (tests/test_double_pendulum.py);
-* friction 0.1 N m s/rad at both joints: a free swing loses about half its
-  amplitude in ~10 s (lightly damped, like the paper's mass-spring-damper);
+* friction 0.1 N m s/rad at both joints: lightly damped, like the paper's
+  mass-spring-damper (damping ratio 0.05): the slow mode's amplitude halves in
+  40 s, the fast mode's in 0.9 s (eigenvalues of the linearised plant);
 * torque limits +-15 N m on both inputs (one grid for the agents): the static
   torques that hold (0.5, 0.5) are u2 = mu2 sin(0.5) = 2.35 N m and
   u1 = u2 + mu1 sin(0.5) = 9.41 N m, so u1 has a margin of 1.6x and u2 of 6x; the
@@ -275,7 +276,8 @@ def sincos(x: Array) -> tuple[Array, Array]:
     sin_r = r + (r * z) * (_S[0] + z * (_S[1] + z * (_S[2] + z * (_S[3] + z * (_S[4] + z * _S[5])))))
     hz = 0.5 * z
     w = 1.0 - hz
-    cos_r = w + (((1.0 - w) - hz) + (z * z) * (_C[0] + z * (_C[1] + z * (_C[2] + z * (_C[3] + z * (_C[4] + z * _C[5]))))))
+    cos_poly = _C[0] + z * (_C[1] + z * (_C[2] + z * (_C[3] + z * (_C[4] + z * _C[5]))))
+    cos_r = w + (((1.0 - w) - hz) + (z * z) * cos_poly)
     q = jnp.bitwise_and(n.astype(jnp.int64), 3)
     odd = q % 2 == 1
     sin_x = jnp.where(odd, cos_r, sin_r)
