@@ -75,8 +75,8 @@ BAD = [
     # unknown names and presets
     (["plant.integrator=rk4"], "plant.integrator", "'rk4'", "must be one of verlet, exact, legacy"),
     (["plant.name=pendulum"], "plant.name", "'pendulum'", "must be one of msd_chain"),
-    (["plant=pendulum"], "plant", "'pendulum'", "must be one of msd"),
-    (["experiment=paper"], "experiment", "'paper'", "must be one of baselines, baselines_chain3, baselines_published, published_code"),
+    (["plant=pendulum"], "plant", "'pendulum'", "must be one of acrobot, double_pendulum, msd, pendubot"),
+    (["experiment=paper"], "experiment", "'paper'", "must be one of baselines, baselines_chain3, baselines_published, double_pendulum, published_code"),
     (["sweep=noise"], "sweep", "'noise'", "add it with +sweep=noise"),
     (["dtype=float16"], "dtype", "'float16'", "must be one of float64, float32"),
     (["agent.grid_search=random"], "agent.grid_search", "'random'", "must be one of full, stationary"),
