@@ -119,6 +119,18 @@ def test_jit_and_no_jit_agree():
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-14)
 
 
+def test_float32_follows_float64():
+    """In float32 the plant uses XLA's own sin and cos (vectorised there) and keeps its dtype."""
+    cfg = config()
+    p32 = dp.make_params(cfg, np.float32)
+    k32 = dp.prepare(jax.tree.map(jnp.asarray, p32))
+    s = jnp.asarray(S0, jnp.float32)
+    got = jax.jit(lambda s: dp.step(k32, s, jnp.asarray([3.0, -1.0], jnp.float32), substeps=10))(s)
+    assert got.dtype == jnp.float32
+    want = po.rk4(rods(cfg), S0, [[3.0, -1.0]], cfg.dt, cfg.substeps)[0]
+    np.testing.assert_allclose(np.asarray(got, np.float64), want, rtol=0, atol=1e-5)
+
+
 def test_rk4_converges_at_fourth_order():
     """One second of a large free swing (and a torque) against DOP853, with 20, 40, 80, 160 substeps
     (at 10 the ratio is still 12.8: dt = 0.1 s is not yet asymptotic for this swing)."""
