@@ -48,18 +48,22 @@ def rods(cfg):
     return po.rods(cfg.mass, cfg.length, cfg.friction, cfg.gravity)
 
 
+_RUNS = {}
+
+
 def engine_run(cfg, s0, torques, w=None):
-    """The engine's state after each agent step (the plant's own step function, jitted)."""
+    """The engine's state after each agent step (the plant's own step function, jitted once per static
+    configuration: the constants are arguments, so the cases of a test share one compiled program)."""
     plant = dp.build(cfg, np.float64)
+    if plant.static not in _RUNS:
+        def body(k, s, uw):
+            s = plant.step(k, s, uw[0], uw[1])
+            return s, s
+
+        _RUNS[plant.static] = jax.jit(lambda k, s, u, w: jax.lax.scan(lambda c, x: body(k, c, x), s, (u, w))[1])
     k = plant.prepare(jax.tree.map(jnp.asarray, plant.params))
     ws = np.zeros_like(torques) if w is None else w
-
-    def body(s, uw):
-        s = plant.step(k, s, uw[0], uw[1])
-        return s, s
-
-    run = jax.jit(lambda s, u, w: jax.lax.scan(body, s, (u, w))[1])
-    return np.asarray(run(jnp.asarray(s0, jnp.float64), jnp.asarray(torques), jnp.asarray(ws)))
+    return np.asarray(_RUNS[plant.static](k, jnp.asarray(s0, jnp.float64), jnp.asarray(torques), jnp.asarray(ws)))
 
 
 # --------------------------------------------------------------------------- sin and cos
