@@ -260,8 +260,8 @@ _C = (4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.480158728947672
 
 
 def sincos(x: Array) -> tuple[Array, Array]:
-    """(sin x, cos x) in float64 from additions, multiplications and one rounding, within ~1 ulp of libm's
-    for |x| < 2^19 pi/2 (about 8e5 rad; checked in tests/test_double_pendulum.py).
+    """(sin x, cos x) in float64 from additions, multiplications and floor, within 2 ulp of libm's for
+    |x| < 2^19 pi/2 (about 8e5 rad; checked in tests/test_double_pendulum.py).
 
     XLA on a CPU computes a float64 ``sin`` or ``cos`` by a scalar libm call: four of them per right-hand
     side took 93% of the plant's time under vmap over episodes. This is fdlibm's algorithm (Cody-Waite
@@ -270,7 +270,7 @@ def sincos(x: Array) -> tuple[Array, Array]:
     (XLA's float32 ones are already vectorised)."""
     if x.dtype != jnp.float64:
         return jnp.sin(x), jnp.cos(x)
-    n = jnp.round(x * (2.0 / math.pi))
+    n = jnp.floor(x * (2.0 / math.pi) + 0.5)  # the nearest multiple of pi/2 (floor vectorises, round did not)
     r = ((x - n * _PIO2_1) - n * _PIO2_2) - n * _PIO2_3
     z = r * r
     sin_r = r + (r * z) * (_S[0] + z * (_S[1] + z * (_S[2] + z * (_S[3] + z * (_S[4] + z * _S[5])))))
@@ -278,12 +278,12 @@ def sincos(x: Array) -> tuple[Array, Array]:
     w = 1.0 - hz
     cos_poly = _C[0] + z * (_C[1] + z * (_C[2] + z * (_C[3] + z * (_C[4] + z * _C[5]))))
     cos_r = w + (((1.0 - w) - hz) + (z * z) * cos_poly)
-    q = jnp.bitwise_and(n.astype(jnp.int64), 3)
-    odd = q % 2 == 1
+    q = n - 4.0 * jnp.floor(n * 0.25)  # the quadrant, 0..3, in floats (integer ops ran twice as slowly)
+    odd = (q == 1.0) | (q == 3.0)
     sin_x = jnp.where(odd, cos_r, sin_r)
     cos_x = jnp.where(odd, sin_r, cos_r)
-    sin_x = jnp.where(q >= 2, -sin_x, sin_x)
-    cos_x = jnp.where((q == 1) | (q == 2), -cos_x, cos_x)
+    sin_x = jnp.where(q >= 2.0, -sin_x, sin_x)
+    cos_x = jnp.where((q == 1.0) | (q == 2.0), -cos_x, cos_x)
     return sin_x, cos_x
 
 
@@ -292,7 +292,8 @@ def derivative(k: DoublePendulumConstants, x: tuple[Array, ...], u: Array) -> tu
     cos and sin of theta1 - theta2 from those of the angles (one :func:`sincos` per angle).
 
     The state is a tuple of four arrays here, not one (4,) array: stacked, XLA fused each RK4 stage into
-    the next and recomputed the polynomials per component (2.6 s against 0.7 s, see :func:`step`)."""
+    the next and recomputed the polynomials per component (2.6 s against 0.7 s, see :func:`step`; 0.3 s
+    with the present :func:`sincos`)."""
     th1, th2, w1, w2 = x
     s1, c1 = sincos(th1)
     s2, c2 = sincos(th2)
@@ -332,8 +333,9 @@ def step(k: DoublePendulumConstants, state: Array, u: Array, w: Array | None = N
     """One agent step: ``substeps`` RK4 steps of ``dt`` with :func:`applied_torque` held.
 
     The substeps run in ``lax.fori_loop``. Measured on a CPU (2000 episodes under vmap, 200 agent steps
-    of 10 substeps): the loop ran in 0.7 s and compiled in 1.8 s; unrolled in Python it ran in 1.4 s
-    and compiled in 8-9 s (XLA fuses across the unrolled substeps and recomputes)."""
+    of 10 substeps, the first version of :func:`sincos`): the loop ran in 0.7 s and compiled in 1.8 s;
+    unrolled in Python it ran in 1.4 s and compiled in 8-9 s (XLA fuses across the unrolled substeps and
+    recomputes). With XLA's libm sin and cos the loop ran in 1.6 s; with the present :func:`sincos`, 0.3 s."""
     torque = applied_torque(k, u, w, actuated)
     x = jax.lax.fori_loop(0, substeps, lambda _, x: rk4_substep(k, x, torque),
                           (state[0], state[1], state[2], state[3]))
