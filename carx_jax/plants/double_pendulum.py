@@ -52,7 +52,8 @@ rad, ``experiment=double_pendulum``):
   the linearised M^-1 diag(mu1, mu2), have periods 2.34 s and 0.87 s;
 * an agent step of ``dt * substeps = 0.01 * 10 = 0.1`` s, short against the
   faster mode (9 agent steps per period), and RK4 substeps of 0.01 s, whose
-  error over 10 s of half-radian swings is ~1e-6 rad (tests/test_double_pendulum.py);
+  error over 10 s of half-radian swings is below 1e-6 rad (1e-7 to 8e-7 against
+  DOP853, tests/test_double_pendulum.py);
 * friction 0.1 N m s/rad at both joints: lightly damped, like the paper's
   mass-spring-damper (damping ratio 0.05): the slow mode's amplitude halves in
   40 s, the fast mode's in 0.9 s (eigenvalues of the linearised plant);
