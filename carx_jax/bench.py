@@ -285,12 +285,25 @@ def main(argv=None) -> int:
                         help="only check the Numba peer (carx_jax.peer) against the engine and time both "
                              "(writes peer.json; needs pip install -e .[bench])")
     parser.add_argument("--peer-episodes", type=int, default=20000, help="episodes per condition of --peer")
+    parser.add_argument("--plants", action="store_true",
+                        help="only time every plant (coupled and uncoupled; warm, and a new process with compilation)")
+    parser.add_argument("--optimizers", action="store_true",
+                        help="only time the one-step optimisers (stationary, exact, grid) on the paper's experiment")
+    parser.add_argument("--variant-episodes", type=int, default=10000,
+                        help="episodes per condition of --plants and --optimizers")
     args = parser.parse_args(argv)
     split_host_devices()  # as the carx-jax command does (before JAX starts its backend)
     if args.peer:
         from carx_jax import bench_peer
 
         bench_peer.peer_bench(500 if args.quick else args.peer_episodes, pathlib.Path(args.out))
+        return 0
+    if args.plants or args.optimizers:
+        from carx_jax import bench_variants
+
+        for kind in ("plants", "optimizers"):
+            if getattr(args, kind):
+                bench_variants.run(kind, 200 if args.quick else args.variant_episodes, pathlib.Path(args.out))
         return 0
     if args.only_drift:
         out = pathlib.Path(args.out)

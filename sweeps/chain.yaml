@@ -3,7 +3,7 @@
 # each job running full coupling (coupled), neighbours only (neighbours) and none (uncoupled) on common
 # noise, so the coupling comparison is paired inside each job.
 #   carx-jax -m +sweep=chain hydra.sweep.dir=results/chain
-episodes: 2000
+episodes: 5000
 output:
   figures: false
 hydra:

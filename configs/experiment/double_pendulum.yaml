@@ -7,7 +7,7 @@
 defaults:
   - override /plant: double_pendulum
 steps: 200
-conditions: [coupled, uncoupled, zero]
+conditions: [coupled, uncoupled, shared_controls, zero]
 agent:
   goal_mean: [0.5, 0.5]
   goal_var: [1.0, 1.0]

@@ -1,0 +1,101 @@
+"""``carx-jax-bench --plants`` and ``--optimizers``: the engine's speed on each plant and with each optimiser.
+
+Each case is a config composed as the command line composes it (``carx_jax.load_config``), run
+twice in this process (the first call compiles, the second is warm) with the episodes per
+condition given, and, for ``--plants``, once more in a new process from import to the last
+chunk, compilation included and the persistent compilation cache off: the time a user waits
+for ``carx-jax <overrides> output.figures=false``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import time
+
+import jax
+
+from carx_jax import io, montecarlo
+from carx_jax.engine.process import split_host_devices
+from carx_jax.engine.program import clear_compiled
+
+#: (label, overrides): every plant shipped, the ARX-EFE agents coupled and uncoupled
+PLANTS = (
+    ("msd (the paper's, 90 steps)", []),
+    ("msd_chain of 3 (90 steps)", ["experiment=baselines_chain3", "conditions=[coupled,uncoupled]"]),
+    ("double_pendulum (200 steps of 10 RK4 substeps)", ["experiment=double_pendulum",
+                                                        "conditions=[coupled,uncoupled]"]),
+    ("acrobot (200 steps of 10 RK4 substeps)", ["experiment=acrobot", "conditions=[coupled,uncoupled]"]),
+)
+
+#: (label, overrides): the one-step optimisers on the paper's experiment
+OPTIMIZERS = (
+    ("stationary (default: the grid's argmin from J's stationary points)", ["agent.optimizer=stationary"]),
+    ("exact (the continuous minimiser)", ["agent.optimizer=exact"]),
+    ("grid (all 999 points)", ["agent.optimizer=grid"]),
+)
+
+
+def _config(overrides: list[str], episodes: int):
+    import carx_jax
+
+    cfg = carx_jax.load_config(list(overrides) + [f"episodes={episodes}", "output.figures=false"])
+    return dataclasses.replace(cfg, mc=dataclasses.replace(cfg.mc, progress="off", keep_trajectories=0))
+
+
+def new_process(overrides: list[str], episodes: int) -> float:
+    """Seconds of a new process composing ``overrides`` and running every condition (cache off)."""
+    code = (
+        "import dataclasses, sys, carx_jax; from carx_jax import montecarlo as mc\n"
+        "from carx_jax.engine.process import enable_compile_cache\n"
+        "enable_compile_cache('off')\n"
+        f"cfg = carx_jax.load_config({list(overrides) + [f'episodes={episodes}', 'output.figures=false']!r})\n"
+        "cfg = dataclasses.replace(cfg, mc=dataclasses.replace(cfg.mc, progress='off', keep_trajectories=0))\n"
+        "mc.run(cfg)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if not k.startswith("XLA_")}
+    split_host_devices(env)  # as the carx-jax command does
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-c", code], check=True, env=env)
+    return time.perf_counter() - t0
+
+
+def time_case(label: str, overrides: list[str], episodes: int, cold: bool) -> dict:
+    cfg = _config(overrides, episodes)
+    clear_compiled()
+    t0 = time.perf_counter()
+    montecarlo.run(cfg)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    montecarlo.run(cfg)
+    warm = time.perf_counter() - t0
+    n = episodes * len(cfg.conditions)
+    row = {"case": label, "overrides": overrides, "conditions": list(cfg.condition_names), "steps": cfg.steps,
+           "episodes_per_condition": episodes, "first_call_s": first, "warm_s": warm,
+           "episodes_per_s": n / warm, "episode_steps_per_s": n * cfg.steps / warm}
+    if cold:
+        row["new_process_s"] = new_process(overrides, episodes)
+    print(f"  {label}: first call {first:6.2f} s, warm {warm:6.2f} s, {row['episodes_per_s']:9,.0f} episodes/s "
+          f"({row['episode_steps_per_s'] / 1e6:.2f} M episode-steps/s)"
+          + (f", new process {row['new_process_s']:.1f} s" if cold else ""), flush=True)
+    return row
+
+
+def run(kind: str, episodes: int, out: pathlib.Path) -> dict:
+    cases = {"plants": PLANTS, "optimizers": OPTIMIZERS}[kind]
+    print(f"carx-jax-bench --{kind} on {jax.devices()[0]} ({os.cpu_count()} cores, {len(jax.devices())} devices), "
+          f"{episodes} episodes per condition", flush=True)
+    rows = [time_case(label, list(over), episodes, cold=kind == "plants") for label, over in cases]
+    if kind == "optimizers":
+        base = rows[0]["episodes_per_s"]
+        for r in rows:
+            r["throughput_vs_stationary"] = r["episodes_per_s"] / base
+    result = {"device": str(jax.devices()[0]), "cpu_count": os.cpu_count(), "devices": len(jax.devices()),
+              "jax": jax.__version__, kind: rows}
+    io.write_json(out / f"{kind}.json", json.loads(json.dumps(result)))
+    print(f"wrote {out / f'{kind}.json'}")
+    return result

@@ -1,0 +1,2 @@
+- experiment=chain_n2
+- +sweep=chain

@@ -1,0 +1,2 @@
+- experiment=chain_n3
+- +sweep=chain

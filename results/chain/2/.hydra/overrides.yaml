@@ -1,0 +1,2 @@
+- experiment=chain_n4
+- +sweep=chain

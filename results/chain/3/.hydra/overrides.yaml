@@ -1,0 +1,2 @@
+- experiment=chain_n6
+- +sweep=chain

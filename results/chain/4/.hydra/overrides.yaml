@@ -1,0 +1,2 @@
+- experiment=chain_n8
+- +sweep=chain
