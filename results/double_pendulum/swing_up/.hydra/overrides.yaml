@@ -1,0 +1,2 @@
+- experiment=double_pendulum_swing_up
+- episodes=2000
