@@ -312,8 +312,8 @@ def candidate_indices(coef: Array, lo: Array, hi: Array, n: int, rising_only: bo
     return jnp.clip(jnp.concatenate(out), 0, n - 1)
 
 
-def _cubic_roots(coef: Array, lo: float, hi: float, rising_only: bool, iters: int = 10,
-                 polish: int = 5) -> list[tuple[Array, Array]]:
+def _cubic_roots(coef: Array, lo: float, hi: float, rising_only: bool, iters: int = 8,
+                 polish: int = 3) -> list[tuple[Array, Array]]:
     """The real roots of the cubic in [lo, hi] to full precision, one per monotone piece:
     ``[(root, found)]``. Each piece (split at the derivative's roots, as in
     :func:`candidate_indices`) is bracketed and bisected ``iters`` times, then polished by
