@@ -86,11 +86,17 @@ def cold_process(episodes: int = 10000, cache: str = "off") -> dict:
         " output=dataclasses.replace(cfg.output, figures=False))\n"
         "mc.run(cfg)\n"
     )
+    return {"episodes_per_condition": episodes, "compile_cache": cache, "wall_s": new_process_seconds(code)}
+
+
+def new_process_seconds(code: str) -> float:
+    """Wall seconds of ``python -c code`` in a new process with one XLA device per core, as the
+    carx-jax command sets it (timed from outside: import and compilation included)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("XLA_")}
-    split_host_devices(env)  # as the carx-jax command does
+    split_host_devices(env)
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-c", code], check=True, env=env)
-    return {"episodes_per_condition": episodes, "compile_cache": cache, "wall_s": time.perf_counter() - t0}
+    return time.perf_counter() - t0
 
 
 def memory_run(episodes: int) -> dict:

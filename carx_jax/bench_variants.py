@@ -13,14 +13,11 @@ import dataclasses
 import json
 import os
 import pathlib
-import subprocess
-import sys
 import time
 
 import jax
 
 from carx_jax import io, montecarlo
-from carx_jax.engine.process import split_host_devices
 from carx_jax.engine.program import clear_compiled
 
 #: (label, overrides): every plant shipped, the ARX-EFE agents coupled and uncoupled
@@ -57,11 +54,9 @@ def new_process(overrides: list[str], episodes: int) -> float:
         "cfg = dataclasses.replace(cfg, mc=dataclasses.replace(cfg.mc, progress='off', keep_trajectories=0))\n"
         "mc.run(cfg)\n"
     )
-    env = {k: v for k, v in os.environ.items() if not k.startswith("XLA_")}
-    split_host_devices(env)  # as the carx-jax command does
-    t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-c", code], check=True, env=env)
-    return time.perf_counter() - t0
+    from carx_jax.bench import new_process_seconds
+
+    return new_process_seconds(code)
 
 
 def time_case(label: str, overrides: list[str], episodes: int, cold: bool) -> dict:

@@ -277,7 +277,7 @@ def test_presets_compose():
     assert cfg.plant.actuated == (True, False) and cfg.signals.u_max == (10.0, 4.0)
     cfg = load_config(["experiment=double_pendulum"])
     assert cfg.plant == dp.DoublePendulumConfig() and cfg.steps == 200
-    assert cfg.agent.goal_mean == (0.5, 0.5) and cfg.condition_names == ("coupled", "uncoupled", "zero")
+    assert cfg.agent.goal_mean == (0.5, 0.5) and cfg.condition_names == ("coupled", "uncoupled", "shared_controls", "zero")
 
 
 def test_lqg_refuses_the_nonlinear_plant_clearly():

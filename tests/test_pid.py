@@ -269,11 +269,15 @@ def _ctx(drives, n_inputs):
                                where="condition p")
 
 
-def test_passive_agents_and_shared_inputs_are_refused():
+def test_passive_outputs_get_no_pid_and_shared_inputs_are_refused():
     from carx_jax.controllers.pid import PIDConfig, build
 
-    with pytest.raises(ConfigError, match=r"^condition p = 'pid': outputs \[1\] have no motor"):
-        build(PIDConfig(), _ctx((0, None), 1))
+    # output 0 has no motor: only output 1's PID runs, on input 0 (error 2 - 0, kp 0.3: u = 0.6)
+    ctrl = build(PIDConfig(kp=(5.0, 0.3), ki=(0.0,), kd=(0.0,)), _ctx((None, 0), 1))
+    _, u, _ = ctrl.step(ctrl.params, ctrl.init(ctrl.params, np.zeros(2)), np.zeros(2), None)
+    np.testing.assert_allclose(np.asarray(u), [0.6], rtol=1e-15)
+    with pytest.raises(ConfigError, match=r"^condition p = 'pid': the plant's outputs have no motor at all"):
+        build(PIDConfig(), _ctx((None, None), 1))
     with pytest.raises(ConfigError, match=r"^condition p = 'pid': needs a different input for every output"):
         build(PIDConfig(), _ctx((0, 0), 1))
     ctrl = build(PIDConfig(kp=(1.0,)), _ctx((1, 0), 2))  # any distinct inputs will do

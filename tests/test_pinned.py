@@ -72,13 +72,23 @@ def _same_share(old, new):
     assert all(_close_ulps(x, y) for x, y in zip(old["ci95"], new["ci95"])), (old, new)
 
 
+#: Keys added to the config after the recording, with the values that keep the recorded behaviour
+#: (``stats.reference`` names the reference condition: any value)
+ADDED = {"plant": {"process_noise_var": 0.0, "actuated": []},
+         "agent": {"coupling": "full", "memory_other_u": 0, "optimizer": "stationary"},
+         "stats": {"reference": None}}
+
+
 def test_config_is_the_recorded_one(pair):
     old, new = pair
     for key in ("seed", "episodes", "steps", "dtype", "agent", "plant", "stats"):
-        got = {k: v for k, v in new["config"][key].items() if k not in ("process_noise_var", "reference")} \
+        added = ADDED.get(key, {})
+        got = {k: v for k, v in new["config"][key].items() if k not in added} \
             if isinstance(new["config"][key], dict) else new["config"][key]
         assert got == old["config"][key], key
-    assert new["config"]["plant"]["process_noise_var"] == 0.0
+        for k, v in added.items():
+            if v is not None:
+                assert new["config"][key][k] == v, (key, k)
 
 
 def test_every_condition_statistic_is_bit_identical(pair):

@@ -8,6 +8,7 @@ uses. The two must agree step for step; and the masks must keep what they mask a
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -44,13 +45,16 @@ def _assert_matches(cfg, seed):
     return traj
 
 
+SLOW = pytest.mark.slow
+
+
 @pytest.mark.parametrize("n,agent,actuated", [
     (4, dict(coupling="neighbours"), ()),
-    (3, dict(memory_other_u=2), ()),
+    pytest.param(3, dict(memory_other_u=2), (), marks=SLOW),
     (4, dict(coupling="neighbours", memory_other_u=1, memory_other_y=1), ()),
-    (3, dict(), (False, True, True)),
+    pytest.param(3, dict(), (False, True, True), marks=SLOW),
     (3, dict(memory_other_u=2), (True, False, True)),
-    (2, dict(coupled=False, memory_other_u=2), (False, True)),
+    pytest.param(2, dict(coupled=False, memory_other_u=2), (False, True), marks=SLOW),
 ], ids=["neighbours-4", "other-u-3", "neighbours-other-u-4", "passive-first", "passive-middle-other-u",
         "uncoupled-passive"])
 def test_matches_oracle(n, agent, actuated):
@@ -78,6 +82,7 @@ def test_coupling_none_is_uncoupled_to_the_bit():
         assert np.array_equal(np.asarray(getattr(a, name)), np.asarray(getattr(b, name))), name
 
 
+@pytest.mark.slow
 def test_neighbours_differs_from_full_on_four_masses():
     """A check that the topology reaches the numbers: on four masses agent 0 loses agents 2 and 3."""
     noise = np.random.default_rng(5).standard_normal((2, STEPS + 1, 4))
@@ -109,9 +114,11 @@ def _final_beliefs(cfg, name, noise):
     x = plant.init(plant.params)
     y = plant.observe(plant.params, x, noise[0])
     state = ctrl.init(ctrl.params, y)
+    step = jax.jit(lambda s, x, y: ctrl.step(ctrl.params, s, y))
+    move = jax.jit(lambda x, u: plant.step(consts, x, u, None))
     for k in range(cfg.steps):
-        state, u, _ = ctrl.step(ctrl.params, state, y)
-        x = plant.step(consts, x, u, None)
+        state, u, _ = step(state, x, y)
+        x = move(x, u)
         y = plant.observe(plant.params, x, noise[k + 1])
     return state.beliefs, ctrl.params.features
 
@@ -148,6 +155,7 @@ def test_passive_input_gets_exactly_zero_whatever_the_controller_sends():
     assert plant.signals.drives == (None, 1)
 
 
+@pytest.mark.slow
 def test_shared_controls_and_neighbours_presets_run_side_by_side():
     """The condition presets compose with the others on one run; the paired statistics come out."""
     cfg = carx_jax.load_config(["experiment=baselines_chain3", "episodes=40", "steps=40", "output.figures=false",

@@ -263,6 +263,23 @@ def grid_value(index: Array, u_min, u_max, n: int, dtype=jnp.float64) -> Array:
     return control_grid(u_min, u_max, n, dtype=dtype)[index]
 
 
+def _monotone_pieces(coef: tuple, lo, hi) -> list[tuple[Array, Array]]:
+    """The cubic's three monotone pieces of [lo, hi], split at the roots of its derivative
+    c'(u) = da u^2 + db u + dc (an empty piece where a root falls outside, or none is real).
+
+    The pieces are separate scalar chains (not a stacked axis of length 3), which XLA fuses
+    into far fewer, denser loops."""
+    da, db, dc = 3.0 * coef[0], 2.0 * coef[1], coef[2]
+    disc = db * db - 4.0 * da * dc
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    qq = -0.5 * (db + jnp.where(db >= 0, sq, -sq))
+    r1 = jnp.where(disc >= 0, qq / da, lo)
+    r2 = jnp.where(disc >= 0, dc / qq, lo)
+    r1, r2 = (jnp.clip(jnp.nan_to_num(r, nan=lo, posinf=hi, neginf=lo), lo, hi) for r in (r1, r2))
+    c_lo, c_hi = jnp.minimum(r1, r2), jnp.maximum(r1, r2)
+    return [(jnp.full_like(c_lo, lo), c_lo), (c_lo, c_hi), (c_hi, jnp.full_like(c_hi, hi))]
+
+
 def candidate_indices(coef: Array, lo: Array, hi: Array, n: int, rising_only: bool = False) -> Array:
     """Grid indices that must hold the grid argmin: the ends, and +-2 cells around each
     real root of the cubic in [lo, hi].
@@ -284,21 +301,11 @@ def candidate_indices(coef: Array, lo: Array, hi: Array, n: int, rising_only: bo
     [lo, hi].
     """
     coef = tuple(coef[k] for k in range(4))  # indexed once (each index is an operation to trace)
-    da, db, dc = 3.0 * coef[0], 2.0 * coef[1], coef[2]  # c'(u) = da u^2 + db u + dc
-    disc = db * db - 4.0 * da * dc
-    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-    qq = -0.5 * (db + jnp.where(db >= 0, sq, -sq))
-    r1 = jnp.where(disc >= 0, qq / da, lo)
-    r2 = jnp.where(disc >= 0, dc / qq, lo)
-    r1, r2 = (jnp.clip(jnp.nan_to_num(r, nan=lo, posinf=hi, neginf=lo), lo, hi) for r in (r1, r2))
-    c_lo, c_hi = jnp.minimum(r1, r2), jnp.maximum(r1, r2)
+    pieces = _monotone_pieces(coef, lo, hi)
     iters = int(np.ceil(np.log2(n)))  # final bracket: under a cell (see above)
     cell = (hi - lo) / (n - 1)
     offsets = jnp.arange(-2, 3, dtype=jnp.int32)
     out = [jnp.asarray([0, n - 1], jnp.int32)]
-    # The three monotone pieces are handled as separate scalar chains (not a stacked
-    # axis of length 3), which XLA fuses into far fewer, denser loops.
-    pieces = [(jnp.full_like(c_lo, lo), c_lo), (c_lo, c_hi), (c_hi, jnp.full_like(c_hi, hi))]
     for a, b in pieces[::2] if rising_only else pieces:
         f_a = _horner(coef, a)
         bracket = f_a * _horner(coef, b) <= 0.0
@@ -320,15 +327,8 @@ def _cubic_roots(coef: Array, lo: float, hi: float, rising_only: bool, iters: in
     ``polish`` Newton steps kept inside the final bracket (a step leaving it bisects instead).
     ``rising_only`` searches only the pieces where the cubic rises (see candidate_indices)."""
     c = tuple(coef[k] for k in range(4))
-    da, db, dc = 3.0 * c[0], 2.0 * c[1], c[2]
-    disc = db * db - 4.0 * da * dc
-    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-    qq = -0.5 * (db + jnp.where(db >= 0, sq, -sq))
-    r1 = jnp.where(disc >= 0, qq / da, lo)
-    r2 = jnp.where(disc >= 0, dc / qq, lo)
-    r1, r2 = (jnp.clip(jnp.nan_to_num(r, nan=lo, posinf=hi, neginf=lo), lo, hi) for r in (r1, r2))
-    c_lo, c_hi = jnp.minimum(r1, r2), jnp.maximum(r1, r2)
-    pieces = [(jnp.full_like(c_lo, lo), c_lo), (c_lo, c_hi), (c_hi, jnp.full_like(c_hi, hi))]
+    da, db, dc = 3.0 * c[0], 2.0 * c[1], c[2]  # c'(u) = da u^2 + db u + dc, for Newton's steps
+    pieces = _monotone_pieces(c, lo, hi)
     out = []
     for a, b in pieces[::2] if rising_only else pieces:
         f_a = _horner(coef, a)
