@@ -280,6 +280,19 @@ def _monotone_pieces(coef: tuple, lo, hi) -> list[tuple[Array, Array]]:
     return [(jnp.full_like(c_lo, lo), c_lo), (c_lo, c_hi), (c_hi, jnp.full_like(c_hi, hi))]
 
 
+def _bisected(coef: tuple, a: Array, b: Array, iters: int) -> tuple[Array, Array, Array, Array]:
+    """``iters`` bisections of [a, b] on a monotone piece of the cubic: (a, b, whether the piece
+    brackets a root, whether the cubic rises on it)."""
+    f_a = _horner(coef, a)
+    bracket = f_a * _horner(coef, b) <= 0.0
+    rising = f_a <= 0.0
+    for _ in range(iters):
+        mid = 0.5 * (a + b)
+        go_right = (_horner(coef, mid) <= 0.0) == rising
+        a, b = jax.lax.select(go_right, mid, a), jax.lax.select(go_right, b, mid)
+    return a, b, bracket, rising
+
+
 def candidate_indices(coef: Array, lo: Array, hi: Array, n: int, rising_only: bool = False) -> Array:
     """Grid indices that must hold the grid argmin: the ends, and +-2 cells around each
     real root of the cubic in [lo, hi].
@@ -307,13 +320,7 @@ def candidate_indices(coef: Array, lo: Array, hi: Array, n: int, rising_only: bo
     offsets = jnp.arange(-2, 3, dtype=jnp.int32)
     out = [jnp.asarray([0, n - 1], jnp.int32)]
     for a, b in pieces[::2] if rising_only else pieces:
-        f_a = _horner(coef, a)
-        bracket = f_a * _horner(coef, b) <= 0.0
-        rising = f_a <= 0.0
-        for _ in range(iters):
-            mid = 0.5 * (a + b)
-            go_right = (_horner(coef, mid) <= 0.0) == rising
-            a, b = jax.lax.select(go_right, mid, a), jax.lax.select(go_right, b, mid)
+        a, b, bracket, _ = _bisected(coef, a, b, iters)
         centre = jnp.where(bracket, jnp.round((0.5 * (a + b) - lo) / cell), 0.0).astype(jnp.int32)
         out.append(centre + offsets)
     return jnp.clip(jnp.concatenate(out), 0, n - 1)
@@ -331,16 +338,10 @@ def _cubic_roots(coef: Array, lo: float, hi: float, rising_only: bool, iters: in
     pieces = _monotone_pieces(c, lo, hi)
     out = []
     for a, b in pieces[::2] if rising_only else pieces:
-        f_a = _horner(coef, a)
-        found = f_a * _horner(coef, b) <= 0.0
-        rising = f_a <= 0.0
-        for _ in range(iters):
-            mid = 0.5 * (a + b)
-            go_right = (_horner(coef, mid) <= 0.0) == rising
-            a, b = jax.lax.select(go_right, mid, a), jax.lax.select(go_right, b, mid)
+        a, b, found, rising = _bisected(c, a, b, iters)
         x = 0.5 * (a + b)
         for _ in range(polish):
-            fx = _horner(coef, x)
+            fx = _horner(c, x)
             go_right = (fx <= 0.0) == rising
             a, b = jax.lax.select(go_right, x, a), jax.lax.select(go_right, b, x)
             newton = x - fx / ((da * x + db) * x + dc)
