@@ -86,11 +86,17 @@ def cold_process(episodes: int = 10000, cache: str = "off") -> dict:
         " output=dataclasses.replace(cfg.output, figures=False))\n"
         "mc.run(cfg)\n"
     )
+    return {"episodes_per_condition": episodes, "compile_cache": cache, "wall_s": new_process_seconds(code)}
+
+
+def new_process_seconds(code: str) -> float:
+    """Wall seconds of ``python -c code`` in a new process with one XLA device per core, as the
+    carx-jax command sets it (timed from outside: import and compilation included)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("XLA_")}
-    split_host_devices(env)  # as the carx-jax command does
+    split_host_devices(env)
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-c", code], check=True, env=env)
-    return {"episodes_per_condition": episodes, "compile_cache": cache, "wall_s": time.perf_counter() - t0}
+    return time.perf_counter() - t0
 
 
 def memory_run(episodes: int) -> dict:
@@ -285,12 +291,25 @@ def main(argv=None) -> int:
                         help="only check the Numba peer (carx_jax.peer) against the engine and time both "
                              "(writes peer.json; needs pip install -e .[bench])")
     parser.add_argument("--peer-episodes", type=int, default=20000, help="episodes per condition of --peer")
+    parser.add_argument("--plants", action="store_true",
+                        help="only time every plant (coupled and uncoupled; warm, and a new process with compilation)")
+    parser.add_argument("--optimizers", action="store_true",
+                        help="only time the one-step optimisers (stationary, exact, grid) on the paper's experiment")
+    parser.add_argument("--variant-episodes", type=int, default=10000,
+                        help="episodes per condition of --plants and --optimizers")
     args = parser.parse_args(argv)
     split_host_devices()  # as the carx-jax command does (before JAX starts its backend)
     if args.peer:
         from carx_jax import bench_peer
 
         bench_peer.peer_bench(500 if args.quick else args.peer_episodes, pathlib.Path(args.out))
+        return 0
+    if args.plants or args.optimizers:
+        from carx_jax import bench_variants
+
+        for kind in ("plants", "optimizers"):
+            if getattr(args, kind):
+                bench_variants.run(kind, 200 if args.quick else args.variant_episodes, pathlib.Path(args.out))
         return 0
     if args.only_drift:
         out = pathlib.Path(args.out)
