@@ -130,6 +130,7 @@ def test_every_bound_active_is_the_box_corner_the_gradient_points_to():
         np.testing.assert_allclose(np.asarray(got.v), want, rtol=0, atol=QP_TOL)
 
 
+@pytest.mark.slow  # compiles the solver at four step counts (about 30 s)
 def test_too_few_steps_say_so_and_more_steps_than_needed_change_nothing():
     rng = np.random.default_rng(12)
     short = 0

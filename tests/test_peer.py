@@ -9,6 +9,9 @@ import pytest
 
 pytest.importorskip("numba")
 
+# Numba compiles both kernels first (about 45 s on 2 cores): the full suite only
+pytestmark = pytest.mark.slow
+
 import carx_jax  # noqa: E402
 from carx_jax import episode, peer  # noqa: E402
 
