@@ -89,6 +89,18 @@ def cold_process(episodes: int = 10000, cache: str = "off") -> dict:
     return {"episodes_per_condition": episodes, "compile_cache": cache, "wall_s": new_process_seconds(code)}
 
 
+def first_and_warm(cfg) -> tuple[float, float]:
+    """Seconds of a first call of ``montecarlo.run(cfg)`` (compiled programs forgotten first, so it
+    compiles) and of a second, warm one."""
+    clear_compiled()
+    t0 = time.perf_counter()
+    montecarlo.run(cfg)
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    montecarlo.run(cfg)
+    return first, time.perf_counter() - t0
+
+
 def new_process_seconds(code: str) -> float:
     """Wall seconds of ``python -c code`` in a new process with one XLA device per core, as the
     carx-jax command sets it (timed from outside: import and compilation included)."""
@@ -160,13 +172,7 @@ def time_conditions(names, episodes: int = 5000, skip_unfit: bool = False) -> li
                 raise
             print(f"  {name:>20}: skipped, it does not fit the paper's plant ({err})", flush=True)
             continue
-        clear_compiled()
-        t0 = time.perf_counter()
-        montecarlo.run(cfg)
-        first = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        montecarlo.run(cfg)
-        warm = time.perf_counter() - t0
+        first, warm = first_and_warm(cfg)
         controller = cfg.conditions[0].controller
         rows.append({"condition": name, "controller": controller, "episodes": episodes, "first_call_s": first,
                      "warm_s": warm, "episodes_per_s": episodes / warm})

@@ -13,12 +13,10 @@ import dataclasses
 import json
 import os
 import pathlib
-import time
 
 import jax
 
-from carx_jax import io, montecarlo
-from carx_jax.engine.program import clear_compiled
+from carx_jax import io
 
 #: (label, overrides): every plant shipped, the ARX-EFE agents coupled and uncoupled
 PLANTS = (
@@ -60,14 +58,10 @@ def new_process(overrides: list[str], episodes: int) -> float:
 
 
 def time_case(label: str, overrides: list[str], episodes: int, cold: bool) -> dict:
+    from carx_jax.bench import first_and_warm
+
     cfg = _config(overrides, episodes)
-    clear_compiled()
-    t0 = time.perf_counter()
-    montecarlo.run(cfg)
-    first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    montecarlo.run(cfg)
-    warm = time.perf_counter() - t0
+    first, warm = first_and_warm(cfg)
     n = episodes * len(cfg.conditions)
     row = {"case": label, "overrides": overrides, "conditions": list(cfg.condition_names), "steps": cfg.steps,
            "episodes_per_condition": episodes, "first_call_s": first, "warm_s": warm,
