@@ -102,6 +102,52 @@ def test_symmetric_tie_is_exact_and_lowest_index_wins(rng):
     assert float(u) == float(grid[minima[0]])  # the control grid's own value, to the bit
 
 
+@pytest.mark.parametrize("s_j, m_shift", [(2.9526627e-166, 0.0), (1e-17, 0.25), (-3e-18, -0.5)])
+def test_symmetric_to_working_precision_uses_the_tie_rule(s_j, m_shift):
+    """A control coefficient too small to move m(u) - m* by one rounding: the computed J is
+    symmetric, and every search returns the negative mirror (hypothesis found mu_j = 3e-166,
+    where XLA's per-element rounding once let the full grid pick +1 and the stationary -1)."""
+    d, j = 6, 4
+    limits = (jnp.asarray(-1.0), jnp.asarray(1.0))
+    mu = np.zeros(d)
+    mu[0], mu[j] = m_shift, s_j
+    b = belief_from(jnp.asarray(mu), jnp.asarray(0.31622777 * np.eye(d)), jnp.asarray(33.5), jnp.asarray(1.0))
+    x0 = jnp.asarray([1.25, 2.75, 0.0, 0.0, 0.0, 0.0])
+    p = efe.EFEParams(goal_mean=jnp.asarray(1.0), goal_var=jnp.asarray(10.0**0.5), eta=jnp.asarray(0.0))
+    mom = efe.moments(b, x0, j)
+    assert float(mom.s) != 0.0 and float(mom.w) == 0.0  # not the exact case
+    assert bool(efe.exactly_symmetric(mom, limits, p))
+    assert not bool(efe.exactly_symmetric(mom, limits))  # without the goal, only mu_j = 0 counts
+    values = np.asarray(efe.efe_grid(b, x0, j, limits, p, n_grid=999))
+    np.testing.assert_array_equal(values, values[::-1])
+    minima = np.flatnonzero(values == values.min())
+    assert len(minima) == 2 and minima[0] + minima[1] == 998  # the information gain pushes to the limits
+    picks = {s: efe.act(b, x0, j, limits, p, n_grid=999, search=s) for s in ("full", "stationary", "exact")}
+    for search, (u, info) in picks.items():
+        assert float(u) == -1.0, search
+        if search != "exact":
+            assert int(info.index) == minima[0], search
+
+
+def test_a_coefficient_that_moves_the_residual_breaks_the_symmetry():
+    """Once mu_j u changes m(u) - m* by a rounding, J is asymmetric and the true side wins."""
+    d, j = 6, 4
+    limits = (jnp.asarray(-1.0), jnp.asarray(1.0))
+    mu = np.zeros(d)
+    mu[j] = 1e-6  # m(+1) is nearer the goal 1
+    b = belief_from(jnp.asarray(mu), jnp.asarray(0.31622777 * np.eye(d)), jnp.asarray(33.5), jnp.asarray(1.0))
+    x0 = jnp.asarray([1.25, 2.75, 0.0, 0.0, 0.0, 0.0])
+    p = efe.EFEParams(goal_mean=jnp.asarray(1.0), goal_var=jnp.asarray(10.0**0.5), eta=jnp.asarray(0.0))
+    assert not bool(efe.exactly_symmetric(efe.moments(b, x0, j), limits, p))
+    for search in ("full", "stationary", "exact"):
+        assert float(efe.act(b, x0, j, limits, p, n_grid=999, search=search)[0]) == 1.0, search
+    # with the goal term off, m(u) does not enter J: symmetric again, the negative side wins
+    terms = ("variance", "info_gain", "control_prior")
+    assert bool(efe.exactly_symmetric(efe.moments(b, x0, j), limits, p, terms))
+    for search in ("full", "stationary", "exact"):
+        assert float(efe.act(b, x0, j, limits, p, n_grid=999, search=search, terms=terms)[0]) == -1.0, search
+
+
 def test_first_exploratory_move_is_negative_in_rollout():
     """The paper's inactive start: u = 0 exactly until the tie breaks to the lowest index."""
     cfg = carx_jax.ExperimentConfig(episodes=8, steps=12)

@@ -111,7 +111,7 @@ def efe_grid(
     mom = moments(belief, x0, j)
     j_minus, j_plus = efe_mirrored(mom, np.arange(_upper_count(n_grid)), limits, n_grid, belief, params, form, terms)
     # for inspection and tests: a symmetric J shows exactly symmetric values
-    j_minus = jnp.where(exactly_symmetric(mom, limits), j_plus, j_minus)
+    j_minus = jnp.where(exactly_symmetric(mom, limits, params, terms), j_plus, j_minus)
     return _assemble(j_minus, j_plus, n_grid)
 
 
@@ -130,10 +130,26 @@ def efe_mirrored(mom, half_pos, limits, n, belief, params, form, terms) -> tuple
     )
 
 
-def exactly_symmetric(mom: Moments, limits: tuple[Array, Array]) -> Array:
-    """True while J(u) = J(-u) holds exactly: mu_j = 0, w = 0 (every past control 0), c = 0."""
-    centred = _concrete(limits[0], "u_min") + _concrete(limits[1], "u_max") == 0
-    return (mom.s == 0) & (mom.w == 0) & centred
+def exactly_symmetric(mom: Moments, limits: tuple[Array, Array], params: EFEParams | None = None,
+                      terms: tuple[str, ...] = TERMS) -> Array:
+    """True while the computed J(u) equals J(-u): w = 0 and c = 0, and the goal residual
+    m(u) - m* rounds to the same number at both limits.
+
+    The exact case is mu_j = 0 (every past control 0). The second case is a control
+    coefficient so small against |m0 - m*| that m0 + mu_j u - m* rounds to one number over
+    the whole grid (rounding is monotone, so equal at both ends means equal throughout):
+    J is then symmetric in the arithmetic that computes it, and comparing the two halves
+    would let XLA's per-element rounding pick the side (a mu_j of 3e-166 did, once).
+    Without ``params`` (or with the goal term off) only the exact case counts for mu_j.
+    """
+    lo, hi = _concrete(limits[0], "u_min"), _concrete(limits[1], "u_max")
+    even = mom.s == 0
+    if "goal" not in terms:
+        even = jnp.ones_like(even)  # J does not depend on m(u)
+    elif params is not None:
+        residual = lambda u: (mom.m0 + mom.s * u) - params.goal_mean  # noqa: E731
+        even = even | (residual(lo) == residual(hi))
+    return even & (mom.w == 0) & (lo + hi == 0)
 
 
 def choose_index(j_minus: Array, j_plus: Array, upper: Array, n: int, symmetric: Array) -> tuple[Array, Array]:
@@ -400,7 +416,7 @@ def act(
     u_min, u_max = limits
     n = n_grid
     n_upper = _upper_count(n)
-    symmetric = exactly_symmetric(mom, limits)
+    symmetric = exactly_symmetric(mom, limits, params, terms)
     if search == "full":
         half = jnp.arange(n_upper, dtype=jnp.int32)
         j_minus, j_plus = efe_mirrored(mom, half, limits, n, belief, params, form, terms)
