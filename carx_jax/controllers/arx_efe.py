@@ -36,15 +36,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from carx_jax import agent, checks, controllers
-from carx_jax.agent import belief, memory
+from carx_jax import agent, checks, controllers, linalg
+from carx_jax.agent import belief, memory, plan
 from carx_jax.types import Array
 
 NAME = "arx_efe"
 EFE_FORMS = ("paper", "legacy")
 COUPLINGS = ("full", "neighbours", "none")
 GRID_SEARCHES = ("full", "stationary")
-OPTIMIZERS = ("stationary", "grid", "exact")
+OPTIMIZERS = ("stationary", "grid", "exact") + plan.OPTIMIZERS
+ONE_STEP = ("stationary", "grid", "exact")  # the optimisers of the one-step objective (H = 1 only)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,6 +59,54 @@ class EFETerms:
 
     def names(self) -> tuple[str, ...]:
         return tuple(f.name for f in dataclasses.fields(self) if getattr(self, f.name))
+
+
+@dataclasses.dataclass(frozen=True)
+class OptConfig:
+    """The iterative optimisers of the horizon-H plan (``agent.optimizer`` newton or optax).
+
+    ``steps``: Newton iterations or optax steps (None: 10 for newton, 200 for optax).
+    ``restarts``: how many of the start plans (the previous plan shifted by one step, then the
+    constant plans u_min/2, 0, u_max/2, u_min, u_max) are optimised; the lowest J wins.
+    ``method``/``learning_rate``: the optax optimiser (the rate decays geometrically to 1e-4 of
+    this over the steps; lbfgs takes its own steps). ``constraint``: the limits by projection
+    or by a log barrier whose weight falls from ``barrier[0]`` to ``barrier[1]`` (optax).
+    """
+
+    steps: int | None = None
+    restarts: int = 6
+    method: str = "adam"
+    learning_rate: float = 0.05
+    constraint: str = "project"
+    barrier: tuple[float, ...] = (1e-2, 1e-10)
+
+    def __post_init__(self):
+        if self.steps is not None:
+            checks.int_at_least("agent.opt.steps", self.steps, 1)
+        checks.int_between("agent.opt.restarts", self.restarts, 1, len(plan.START_NAMES))
+        checks.choice("agent.opt.method", self.method, plan.METHODS)
+        checks.positive("agent.opt.learning_rate", self.learning_rate)
+        checks.choice("agent.opt.constraint", self.constraint, plan.CONSTRAINTS)
+        checks.length("agent.opt.barrier", self.barrier, 2, "[initial weight, final weight]")
+        checks.each("agent.opt.barrier", self.barrier, checks.positive)
+        if not self.barrier[1] <= self.barrier[0]:
+            raise checks.ConfigError("agent.opt.barrier", list(self.barrier), "the final weight must not exceed the "
+                                     "initial one")
+
+
+@dataclasses.dataclass(frozen=True)
+class NestedConfig:
+    """How coupled planning agents settle each other's plans (``agent.horizon`` > 1 or an iterative
+    optimiser): ``jacobi`` (all best-respond to the previous iteration's plans), ``gauss_seidel``
+    (in index order, each on the newest plans) or ``team`` (one minimisation of the summed J over
+    every plan); ``iters`` iterations of jacobi or gauss_seidel."""
+
+    solver: str = "jacobi"
+    iters: int = 3
+
+    def __post_init__(self):
+        checks.choice("agent.nested.solver", self.solver, plan.SOLVERS)
+        checks.int_at_least("agent.nested.iters", self.iters, 1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,6 +133,9 @@ class AgentConfig:
     n_grid: int = 999
     grid_search: str = "stationary"
     optimizer: str = "stationary"
+    horizon: int = 1
+    opt: OptConfig = dataclasses.field(default_factory=OptConfig)
+    nested: NestedConfig = dataclasses.field(default_factory=NestedConfig)
     efe_terms: EFETerms = dataclasses.field(default_factory=EFETerms)
 
     def __post_init__(self):
@@ -106,6 +158,10 @@ class AgentConfig:
         checks.int_at_least("agent.n_grid", self.n_grid, 2)
         checks.choice("agent.grid_search", self.grid_search, GRID_SEARCHES)
         checks.choice("agent.optimizer", self.optimizer, OPTIMIZERS)
+        checks.int_at_least("agent.horizon", self.horizon, 1)
+        if self.horizon > 1 and self.optimizer in ONE_STEP:
+            raise checks.ConfigError("agent.optimizer", self.optimizer, f"plans one step only; with agent.horizon = "
+                                     f"{self.horizon} use one of {', '.join(plan.OPTIMIZERS)}")
         if self.optimizer == "exact" and self.grid_search == "full":
             raise checks.ConfigError("agent.grid_search", self.grid_search,
                                      "must be stationary with agent.optimizer = exact (which uses no grid)")
@@ -119,11 +175,26 @@ class AgentConfig:
 
 
     @property
+    def planning(self) -> bool:
+        """Whether the agents plan with an iterative optimiser (:mod:`carx_jax.agent.plan`)."""
+        return self.optimizer in plan.OPTIMIZERS
+
+    def plan_spec(self) -> plan.PlanSpec:
+        """The planner's static settings."""
+        steps = self.opt.steps if self.opt.steps is not None else (10 if self.optimizer == "newton" else 200)
+        return plan.PlanSpec(horizon=self.horizon, optimizer=self.optimizer, steps=steps, restarts=self.opt.restarts,
+                             solver=self.nested.solver, iters=self.nested.iters, method=self.opt.method,
+                             learning_rate=self.opt.learning_rate, constraint=self.opt.constraint,
+                             barrier=tuple(self.opt.barrier))
+
+    @property
     def search(self) -> str:
         """How :func:`carx_jax.agent.efe.act` picks u: full (the whole grid), stationary (the grid
         points beside J's stationary points: the same choice) or exact (no grid)."""
         if self.optimizer == "exact":
             return "exact"
+        if self.planning:
+            return self.grid_search  # unused: the planner takes no grid
         return "full" if self.optimizer == "grid" else self.grid_search
 
     @property
@@ -161,6 +232,7 @@ class State(NamedTuple):
     beliefs: belief.NormalGamma  # stacked over agents
     mem: memory.Memory
     k: Array  # int32: readings taken so far (indexes log_norm)
+    plan: Array  # (agents, H): the last plans (the planner's warm start; zeros for the one-step agents)
 
 
 class Info(NamedTuple):
@@ -171,6 +243,19 @@ class Info(NamedTuple):
     pred_var: Array  # beta/(alpha-1) (x(u_k)' Lambda^-1 x(u_k) + 1)
     surprise: Array  # -log Student-t(y_k) under the belief before the update
     efe: Array  # J(u_k)
+
+
+class PlanStepInfo(NamedTuple):
+    """:class:`Info` of planning agents, plus the planner's diagnostics (:class:`plan.PlanInfo`):
+    ``efe`` is then the horizon-H J of the plan."""
+
+    pred_mean: Array
+    pred_var: Array
+    surprise: Array
+    efe: Array
+    u_var: Array  # the Laplace variance of u_k: (Hessian of J over the own plan)^-1 [0, 0]
+    grad_norm: Array  # the final projected-gradient norm of the own plan
+    nested_residual: Array  # the last nested iteration's largest plan change
 
 
 def spec_of(settings: AgentConfig, n_agents: int, u_limits: tuple[float, float], *, coupled: bool) -> agent.AgentSpec:
@@ -227,19 +312,61 @@ def build(settings: AgentConfig, ctx: controllers.Context) -> controllers.Contro
         features=feature_mask(settings, n, active),
     )
 
+    planning = settings.planning
+    pspec = settings.plan_spec()
+    horizon = settings.horizon if planning else 1
+    own = mspec.own_features()
+
     def init(params: Params, y0: Array) -> State:
         return State(beliefs=agent.init(spec, params.agent), mem=memory.init(mspec, y0.dtype),
-                     k=jnp.zeros((), jnp.int32))
+                     k=jnp.zeros((), jnp.int32), plan=jnp.zeros((n, horizon), y0.dtype))
 
     def regressors(params: Params, mem: memory.Memory) -> Array:
         x = memory.regressors(mspec, mem)
         return jnp.where(params.features, x, jnp.zeros_like(x))
+
+    def rollout(params: Params, beliefs, yhist: Array, uhist: Array, V: Array) -> Array:
+        """Every agent's regressors phi_t (N, H, D) of the plans V (N, H): the output memories
+        rolled forward with the predicted means, the control memories with the plans."""
+        xs, yh, ph = [], yhist, uhist
+        for t in range(horizon):
+            ph = memory.push(ph, V[:, t])
+            x = regressors(params, memory.Memory(yh, ph))
+            if hold_others:  # at t = 1 the others hold their last control (they choose at once)
+                view = memory.push(uhist, uhist[:, 0]) if t == 0 else ph
+                x = jnp.where(own, x, regressors(params, memory.Memory(yh, view)))
+            xs.append(x)
+            yh = memory.push(yh, jax.vmap(linalg.dot)(beliefs.mean, x))
+        return jnp.stack(xs, axis=1)
+
+    def plan_step(params: Params, state: State, beliefs, yhist: Array):
+        p = params.agent
+        x0, G = plan.affine_regressors(lambda V: rollout(params, beliefs, yhist, state.mem.uhist, V), n, horizon,
+                                       yhist.dtype)
+        ob = plan.objective(beliefs, x0, G, p.goal_mean, p.goal_var, jnp.broadcast_to(p.eta, p.goal_mean.shape),
+                            form=settings.efe_form, terms=settings.efe_terms.names(), forward=belief.forward)
+        V, pinfo = plan.solve(ob, plan.shifted(state.plan), pspec, active, spec.u_limits,
+                              coupled=settings.topology != "none")
+        vec = V.reshape(-1)
+        x1 = x0[:, 0] + plan._apply(G[:, 0], vec)  # the regressors of the applied controls
+        z = ob.f[:, 0] + plan._apply(ob.F[:, 0], vec)
+        pred_var = beliefs.beta / (beliefs.alpha - 1.0) * (plan._sum(z * z, -1) + 1.0)
+        return V, jax.vmap(linalg.dot)(beliefs.mean, x1), pred_var, pinfo
 
     def step(params: Params, state: State, y: Array, key=None) -> tuple[State, Array, Info]:
         zeros = jnp.zeros_like(y)
         x = regressors(params, state.mem)
         beliefs, surprise = agent.update(state.beliefs, x, y, jnp.asarray(params.log_norm)[state.k])
         yhist = memory.push(state.mem.yhist, y)
+        if planning:
+            V, pred_mean, pred_var, pinfo = plan_step(params, state, beliefs, yhist)
+            u = V[:, 0]
+            nxt = State(beliefs=beliefs, mem=memory.Memory(yhist, memory.push(state.mem.uhist, u)), k=state.k + 1,
+                        plan=V)
+            u_in = u if identity else jnp.zeros((n_inputs,), u.dtype).at[targets].set(u[acting])
+            return nxt, u_in, PlanStepInfo(pred_mean=pred_mean, pred_var=pred_var, surprise=surprise, efe=pinfo.efe,
+                                           u_var=pinfo.u_var, grad_norm=pinfo.grad_norm,
+                                           nested_residual=pinfo.nested_residual)
         if hold_others:  # the others' current-control slots hold their last control; the own one is 0
             x0 = regressors(params, memory.Memory(yhist, memory.push(state.mem.uhist, state.mem.uhist[:, 0])))
             x0 = x0.at[:, j].set(0.0)
@@ -252,13 +379,15 @@ def build(settings: AgentConfig, ctx: controllers.Context) -> controllers.Contro
             u = jnp.where(active, u, zeros)
             pred_mean, pred_var, efe_u = (jnp.where(active, a, b) for a, b in zip(
                 (pred_mean, pred_var, efe_u), at_zero))
-        nxt = State(beliefs=beliefs, mem=memory.Memory(yhist, memory.push(state.mem.uhist, u)), k=state.k + 1)
+        nxt = State(beliefs=beliefs, mem=memory.Memory(yhist, memory.push(state.mem.uhist, u)), k=state.k + 1,
+                    plan=state.plan)
         u_in = u if identity else jnp.zeros((n_inputs,), u.dtype).at[targets].set(u[acting])
         return nxt, u_in, Info(pred_mean=pred_mean, pred_var=pred_var, surprise=surprise, efe=efe_u)
 
     field = jax.ShapeDtypeStruct((n,), dtype)
-    return controllers.Controller(name=NAME, init=init, step=step, params=params, layout=(spec, ctx.steps, ctx.dtype, tuple(drives), n_inputs),
-                                  summary_fields=("surprise",), info={f: field for f in Info._fields})
+    return controllers.Controller(name=NAME, init=init, step=step, params=params, layout=(spec, ctx.steps, ctx.dtype, tuple(drives), n_inputs, pspec if planning else None),
+                                  summary_fields=("surprise",),
+                                  info={f: field for f in (PlanStepInfo if planning else Info)._fields})
 
 
 controllers.register(NAME, AgentConfig, build, section="agent")

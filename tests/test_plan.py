@@ -1,0 +1,347 @@
+"""Planning ahead (issue 10): the horizon-H expected free energy, its closed-form derivatives,
+the projected Newton and optax optimisers, the nested solvers of coupled agents.
+
+The objective is checked against tests/plan_oracle.py (NumPy, written from the issue's text,
+each agent's regressor built from only the slots it uses, the memories rolled forward step
+by step); the closed-form gradient and Hessian against finite differences of it; the plans
+against SciPy's bound-constrained L-BFGS-B from many starts; H = 1 against the exact one-step
+minimiser of carx_jax.agent.efe.
+"""
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import belief_from
+from plan_oracle import horizon_efe, prediction
+from scipy import optimize
+
+import carx_jax
+from carx_jax import checks, controllers, plants
+from carx_jax.agent import belief as ng
+from carx_jax.agent import efe, plan
+from carx_jax.controllers import arx_efe
+
+SLOW = pytest.mark.slow
+
+
+# --------------------------------------------------------------------------- closed forms
+
+
+def random_problem(rng, k=2, h=3, d=4, p=5):
+    return plan.Problem(
+        d=jnp.asarray(rng.standard_normal((k, h))), g=jnp.asarray(rng.standard_normal((k, h, p))),
+        f=jnp.asarray(rng.standard_normal((k, h, d))), F=jnp.asarray(rng.standard_normal((k, h, d, p))),
+        a=jnp.asarray(rng.uniform(0.1, 2, k)), b=jnp.asarray(rng.uniform(0.01, 1, k)),
+        c=jnp.asarray(rng.uniform(0.2, 1, k)), e=jnp.asarray(rng.uniform(0, 0.1, p)),
+        lo=-jnp.ones(p), hi=jnp.ones(p),
+    )
+
+
+def problem_value_numpy(pb, v):
+    """The Problem's objective with NumPy, term by term."""
+    total = float(np.sum(np.asarray(pb.e) * v * v))
+    for k in range(pb.d.shape[0]):
+        for t in range(pb.d.shape[1]):
+            res = float(pb.d[k, t] + np.asarray(pb.g[k, t]) @ v)
+            z = np.asarray(pb.f[k, t]) + np.asarray(pb.F[k, t]) @ v
+            q = float(z @ z)
+            total += float(pb.a[k]) * res**2 + float(pb.b[k]) * (1 + q) - float(pb.c[k]) * np.log1p(q)
+    return total
+
+
+def test_value_gradient_and_hessian_match_numpy_and_finite_differences(rng):
+    for _ in range(5):
+        pb = random_problem(rng)
+        v = rng.uniform(-1, 1, 5)
+        assert abs(float(plan.value(pb, jnp.asarray(v))) - problem_value_numpy(pb, v)) <= 1e-12 * (
+            1 + abs(problem_value_numpy(pb, v)))
+        grad, hess = (np.asarray(a) for a in plan.grad_hess(pb, jnp.asarray(v)))
+        h = 1e-5
+        fd_g = np.array([(problem_value_numpy(pb, v + h * e) - problem_value_numpy(pb, v - h * e)) / (2 * h)
+                         for e in np.eye(5)])
+        np.testing.assert_allclose(grad, fd_g, rtol=1e-7, atol=1e-7)
+        fd_h = np.array([(np.asarray(plan.grad_hess(pb, jnp.asarray(v + h * e))[0])
+                          - np.asarray(plan.grad_hess(pb, jnp.asarray(v - h * e))[0])) / (2 * h) for e in np.eye(5)])
+        np.testing.assert_allclose(hess, fd_h, rtol=1e-6, atol=1e-6)
+        np.testing.assert_array_equal(hess, hess.T)
+        np.testing.assert_allclose(np.asarray(plan.grad_hess_grad(pb, jnp.asarray(v))), grad, rtol=1e-14, atol=1e-14)
+
+
+def test_modified_cholesky_solves_and_makes_a_descent_direction(rng):
+    a = rng.standard_normal((6, 6))
+    spd = a @ a.T + 0.5 * np.eye(6)
+    b = rng.standard_normal(6)
+    np.testing.assert_allclose(np.asarray(plan.cho_solve(plan.cholesky(jnp.asarray(spd)), jnp.asarray(b))),
+                               np.linalg.solve(spd, b), rtol=1e-10)
+    indefinite = (a + a.T) / 2
+    assert np.linalg.eigvalsh(indefinite).min() < 0
+    assert np.isnan(np.asarray(plan.cho_solve(plan.cholesky(jnp.asarray(indefinite)), jnp.asarray(b)))).any()
+    d = np.asarray(plan.cho_solve(plan.cholesky(jnp.asarray(indefinite), jnp.asarray(1e-8)), jnp.asarray(b)))
+    assert np.all(np.isfinite(d)) and float(d @ b) > 0  # -d descends along -grad = -b
+
+
+# --------------------------------------------------------------------------- H = 1 against the exact minimiser
+
+D1, J1 = 6, 4
+
+
+def one_step_case(rng):
+    mu = rng.uniform(-3, 3, D1)
+    a = rng.standard_normal((D1, D1))
+    lam = a @ a.T * 10 ** rng.uniform(-3, 1) + 0.1 * np.eye(D1)
+    x0 = rng.uniform(-3, 3, D1)
+    x0[J1] = 0.0
+    eta = 0.0 if rng.random() < 0.3 else 10 ** rng.uniform(-5, 0)
+    return (mu, lam, x0, rng.uniform(1.01, 50), 10 ** rng.uniform(-4, 1), rng.uniform(-3, 3),
+            10 ** rng.uniform(-2, 1), eta)
+
+
+@functools.lru_cache(maxsize=None)
+def one_step_pair(spec):
+    def run(mu, lam, x0, a, b, gm, gv, eta):
+        bel = belief_from(mu, lam, a, b)
+        p = efe.EFEParams(goal_mean=gm, goal_var=gv, eta=eta)
+        _, info = efe.act(bel, x0, J1, (-1.0, 1.0), p, n_grid=999, search="exact")
+        roll = lambda V: (x0 + V[0, 0] * jnp.eye(D1)[J1])[None, None, :]  # noqa: E731
+        x, G = plan.affine_regressors(roll, 1, 1, jnp.float64)
+        ob = plan.objective(jax.tree.map(lambda leaf: leaf[None], bel), x, G, gm[None], gv[None], eta[None],
+                            form="paper", terms=efe.TERMS, forward=ng.forward)
+        V, pi = plan.solve(ob, jnp.zeros((1, 1)), spec, np.array([True]), (-1.0, 1.0), coupled=False)
+        return info.efe, V[0, 0], pi.efe[0]
+
+    return jax.jit(jax.vmap(run))
+
+
+@pytest.mark.parametrize("optimizer,method,constraint,n_states", [
+    ("newton", "adam", "project", 3000),
+    pytest.param("optax", "adam", "project", 500, marks=SLOW),
+    pytest.param("optax", "adam", "barrier", 500, marks=SLOW),
+])
+def test_one_step_plans_reach_the_exact_minimum(rng, optimizer, method, constraint, n_states):
+    """H = 1: the iterative optimisers reach the exact one-step minimiser's J within 1e-8 relative."""
+    steps = 10 if optimizer == "newton" else 400
+    spec = plan.PlanSpec(horizon=1, optimizer=optimizer, steps=steps, method=method, constraint=constraint)
+    cases = [one_step_case(rng) for _ in range(n_states)]
+    args = [jnp.asarray(np.stack([c[k] for c in cases])) for k in range(8)]
+    j_exact, u, j_plan = (np.asarray(a) for a in one_step_pair(spec)(*args))
+    assert np.all((u >= -1.0) & (u <= 1.0)) and np.all(np.isfinite(u))
+    excess = (j_plan - j_exact) / np.maximum(1.0, np.abs(j_exact))
+    assert excess.max() <= 1e-8, (excess.max(), int(np.argmax(excess)))
+
+
+# --------------------------------------------------------------------------- the controller against the oracle
+
+
+def _chain_config(n, horizon, steps=30, actuated=(), **agent):
+    base = carx_jax.ExperimentConfig(episodes=1, steps=steps)
+    plant = dataclasses.replace(
+        base.plant, mass=(1.0, 2.0, 0.5)[:n], damping=(0.1, 0.2, 0.1)[:n], stiffness=(1.0, 1.5, 0.8)[:n],
+        init_position=(0.0,) * n, init_velocity=(0.0,) * n, actuated=actuated)
+    settings = dict(goal_mean=(0.5, 1.0, 1.5)[:n], goal_var=(1.0,) * n, optimizer="newton", horizon=horizon)
+    settings.update(agent)
+    return dataclasses.replace(base, plant=plant, agent=dataclasses.replace(base.agent, **settings))
+
+
+def _states(cfg, name, seed):
+    """(state before, state after, info) of the last of ``cfg.steps`` closed-loop steps."""
+    plant = plants.build(cfg.plant, jnp.float64)
+    ctrl = controllers.build(cfg.condition(name).controller, cfg.settings(name), cfg.context(name))
+    consts = plant.prepare(plant.params)
+    noise = np.random.default_rng(seed).standard_normal((cfg.steps + 1, cfg.plant.n_masses))
+    x = plant.init(plant.params)
+    y = plant.observe(plant.params, x, noise[0])
+    state = ctrl.init(ctrl.params, y)
+    step = jax.jit(lambda s, y: ctrl.step(ctrl.params, s, y))
+    move = jax.jit(lambda x, u: plant.step(consts, x, u, None))
+    for k in range(cfg.steps):
+        before = state
+        state, u, info = step(state, y)
+        x = move(x, u)
+        y = plant.observe(plant.params, x, noise[k + 1])
+    return before, state, info, np.asarray(ctrl.params.features)
+
+
+def _oracle_inputs(cfg, name, before, after, features):
+    settings = cfg.settings(name)
+    n = cfg.plant.n_masses
+    mean, chol = np.asarray(after.beliefs.mean), np.asarray(after.beliefs.chol)
+    mus = [mean[i, features[i]] for i in range(n)]
+    lams = [(chol[i] @ chol[i].T)[np.ix_(features[i], features[i])] for i in range(n)]
+    actuated = cfg.plant.actuated
+    active = [True] * n if not actuated else list(actuated)
+    layout = dict(
+        y_lags=np.asarray(after.mem.yhist).T, u_lags=np.asarray(before.mem.uhist).T, coupled=settings.topology != "none",
+        coupling=settings.topology, memory_y=settings.memory_y, memory_u=settings.memory_u,
+        memory_other_y=settings.memory_other_y, memory_other_u=settings.memory_other_u, active=active)
+    beliefs = dict(mus=mus, lams=lams, alphas=np.asarray(after.beliefs.alpha), betas=np.asarray(after.beliefs.beta))
+    goals = dict(goal_mean=settings.goal_mean, goal_var=settings.goal_var, eta=settings.eta,
+                 form=settings.efe_form, terms=settings.efe_terms.names())
+    return layout, beliefs, goals, active
+
+
+def _condition(agent):
+    return "uncoupled" if agent.get("coupled") is False else "coupled"
+
+
+CASES = {
+    "coupled-2": (2, 3, (), dict()),
+    "uncoupled-2": (2, 3, (), dict(coupled=False)),
+    "neighbours-3-other-u": (3, 2, (), dict(coupling="neighbours", memory_other_u=1)),
+    "passive-2-team": (2, 3, (False, True), dict(nested=arx_efe.NestedConfig(solver="team"))),
+    "gauss-seidel-3-legacy": (3, 2, (), dict(efe_form="legacy", nested=arx_efe.NestedConfig(solver="gauss_seidel"))),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_controller_objective_matches_the_oracle(case):
+    """The engine's J at its plan, its prediction, its plan's limits, against the rolled-forward oracle."""
+    n, horizon, actuated, agent = CASES[case]
+    cfg = _chain_config(n, horizon, actuated=actuated, **agent)
+    name = _condition(agent)
+    before, after, info, features = _states(cfg, name, seed=11)
+    V = np.asarray(after.plan)
+    assert V.shape == (n, horizon) and np.all(np.abs(V) <= 1.0) and np.all(np.isfinite(V))
+    layout, beliefs, goals, active = _oracle_inputs(cfg, name, before, after, features)
+    assert np.any(V != 0.0)
+    for i in range(n):
+        if not active[i]:
+            assert np.all(V[i] == 0.0)
+        j = horizon_efe(i, V, **beliefs, **goals, **layout)
+        np.testing.assert_allclose(float(info.efe[i]), j, rtol=1e-9, atol=1e-9, err_msg=f"agent {i}")
+        m, var = prediction(i, V, **beliefs, **layout)
+        np.testing.assert_allclose(float(info.pred_mean[i]), m, rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(float(info.pred_var[i]), var, rtol=1e-9, atol=1e-9)
+    assert np.all(np.isfinite(np.asarray(info.grad_norm)))
+
+
+def _scipy_best(fun, n_vars, rng, starts=40):
+    best = np.inf
+    for s in range(starts):
+        x0 = rng.uniform(-1, 1, n_vars) if s else np.zeros(n_vars)
+        r = optimize.minimize(fun, x0, method="L-BFGS-B", bounds=[(-1, 1)] * n_vars,
+                              options=dict(ftol=1e-15, gtol=1e-12, maxiter=2000))
+        best = min(best, float(r.fun))
+    return best
+
+
+@pytest.mark.parametrize("case,seed", [("uncoupled-2", 21), pytest.param("uncoupled-2", 22, marks=SLOW),
+                                       ("passive-2-team", 23)])
+def test_plans_reach_the_best_of_a_scipy_multistart(case, seed):
+    """H > 1: each uncoupled agent's plan (or the team's plan) is as good as L-BFGS-B from 40 starts."""
+    n, horizon, actuated, agent = CASES[case]
+    cfg = _chain_config(n, horizon, actuated=actuated, steps=20 + seed % 7, **agent)
+    name = _condition(agent)
+    before, after, info, features = _states(cfg, name, seed=seed)
+    V = np.asarray(after.plan)
+    layout, beliefs, goals, active = _oracle_inputs(cfg, name, before, after, features)
+    rng = np.random.default_rng(seed)
+    if agent.get("nested") is not None and agent["nested"].solver == "team":
+        acting = [i for i in range(n) if active[i]]
+
+        def total(w):
+            W = np.zeros((n, horizon))
+            W[acting] = w.reshape(len(acting), horizon)
+            return sum(horizon_efe(i, W, **beliefs, **goals, **layout) for i in range(n))
+
+        ours = total(V[acting].reshape(-1))
+        best = _scipy_best(total, len(acting) * horizon, rng)
+        assert ours <= best + 1e-6 * max(1.0, abs(best)), (ours, best)
+    else:
+        for i in range(n):
+            def own(w, i=i):
+                W = V.copy()
+                W[i] = w
+                return horizon_efe(i, W, **beliefs, **goals, **layout)
+
+            ours = own(V[i])
+            best = _scipy_best(own, horizon, rng)
+            assert ours <= best + 1e-6 * max(1.0, abs(best)), (i, ours, best)
+
+
+# --------------------------------------------------------------------------- the nested solvers
+
+
+def test_gauss_seidel_reaches_a_one_way_fixed_point_in_one_iteration(rng):
+    """Agent 1 watches agent 0, agent 0 ignores agent 1 (its coefficients on agent 1's slots are 0,
+    and agent 1's controls do not move its predictions): Gauss-Seidel is at the fixed point after
+    one sweep, Jacobi after two."""
+    n, h, d = 2, 3, 4
+    p = n * h
+    ob = plan.Objective(
+        d=jnp.asarray(rng.standard_normal((n, h))), g=jnp.asarray(rng.standard_normal((n, h, p))),
+        f=jnp.asarray(rng.standard_normal((n, h, d))), F=jnp.asarray(rng.standard_normal((n, h, d, p))),
+        a=jnp.asarray([0.5, 0.7]), b=jnp.asarray([0.1, 0.2]), c=jnp.asarray([0.5, 0.5]), eta=jnp.asarray([1e-3, 1e-3]))
+    ob = ob._replace(g=ob.g.at[0, :, h:].set(0.0), F=ob.F.at[0, :, :, h:].set(0.0))  # J_0 ignores v_1
+    warm = jnp.asarray(rng.uniform(-1, 1, (n, h)))
+    active = np.array([True, True])
+    solve = lambda solver, iters: plan.solve(  # noqa: E731
+        ob, warm, plan.PlanSpec(horizon=h, solver=solver, iters=iters), active, (-1.0, 1.0), coupled=True)
+    gs1, _ = solve("gauss_seidel", 1)
+    gs2, info2 = solve("gauss_seidel", 2)
+    np.testing.assert_allclose(np.asarray(gs2), np.asarray(gs1), atol=1e-7)
+    assert float(np.max(np.asarray(info2.nested_residual))) <= 1e-7
+    jac1, info_j1 = solve("jacobi", 1)
+    jac2, _ = solve("jacobi", 2)
+    np.testing.assert_allclose(np.asarray(jac1[0]), np.asarray(gs1[0]), atol=1e-7)  # agent 0: one response
+    np.testing.assert_allclose(np.asarray(jac2), np.asarray(gs1), atol=1e-7)
+    # and the team's summed J is no larger than the fixed point's
+    team, _ = solve("team", 1)
+
+    def summed(V):
+        return sum(float(plan.value(plan._own_problem(ob, i, V, -1.0, 1.0), V[i])) for i in range(n))
+
+    assert summed(team) <= summed(gs1) + 1e-9 * max(1.0, abs(summed(gs1)))
+
+
+def test_uncoupled_agents_need_no_nested_iteration(rng):
+    n, h, d = 2, 2, 3
+    p = n * h
+    g = jnp.asarray(rng.standard_normal((n, h, p))).at[0, :, h:].set(0.0).at[1, :, :h].set(0.0)
+    F = jnp.asarray(rng.standard_normal((n, h, d, p))).at[0, :, :, h:].set(0.0).at[1, :, :, :h].set(0.0)
+    ob = plan.Objective(d=jnp.asarray(rng.standard_normal((n, h))), g=g, f=jnp.asarray(rng.standard_normal((n, h, d))),
+                        F=F, a=jnp.ones(n), b=0.1 * jnp.ones(n), c=0.5 * jnp.ones(n), eta=1e-3 * jnp.ones(n))
+    warm = jnp.zeros((n, h))
+    spec = plan.PlanSpec(horizon=h, iters=5)
+    once, info = plan.solve(ob, warm, spec, np.array([True, True]), (-1.0, 1.0), coupled=False)
+    many, _ = plan.solve(ob, warm, spec, np.array([True, True]), (-1.0, 1.0), coupled=True)
+    np.testing.assert_allclose(np.asarray(once), np.asarray(many), atol=1e-9)
+    assert np.all(np.asarray(info.nested_residual) == np.max(np.abs(np.asarray(once) - 0.0), axis=1))
+
+
+# --------------------------------------------------------------------------- ties, limits, bad input
+
+
+def test_symmetric_state_plans_the_negative_side_with_exact_zeros():
+    """While every past control is 0, J(-V) = J(V): the first move is negative, as the one-step agents'."""
+    cfg = _chain_config(2, 3, steps=8)
+    traj = carx_jax.simulate(dataclasses.replace(cfg, episodes=4))
+    u = np.asarray(traj.u)
+    for e in range(u.shape[0]):
+        for i in range(u.shape[2]):
+            nz = np.flatnonzero(u[e, :, i] != 0.0)
+            assert nz.size and np.all(u[e, : nz[0], i] == 0.0)
+            assert u[e, nz[0], i] < 0
+
+
+@pytest.mark.parametrize("override,field", [
+    ("agent.horizon=0", "agent.horizon"),
+    ("agent.horizon=3", "agent.optimizer"),  # the default (stationary) plans one step only
+    ("agent.optimizer=newtonn", "agent.optimizer"),
+    ("agent.nested.solver=jacobian", "agent.nested.solver"),
+    ("agent.nested.iters=0", "agent.nested.iters"),
+    ("agent.opt.steps=0", "agent.opt.steps"),
+    ("agent.opt.learning_rate=0", "agent.opt.learning_rate"),
+    ("agent.opt.learning_rate=-0.1", "agent.opt.learning_rate"),
+    ("agent.opt.method=rmsprop", "agent.opt.method"),
+    ("agent.opt.constraint=penalty", "agent.opt.constraint"),
+    ("agent.opt.restarts=7", "agent.opt.restarts"),
+    ("agent.opt.barrier=[1e-10,1e-2]", "agent.opt.barrier"),
+])
+def test_bad_planning_settings_name_the_field(override, field):
+    with pytest.raises(checks.ConfigError) as err:
+        carx_jax.load_config([override])
+    assert field in str(err.value)
