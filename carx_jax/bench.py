@@ -301,8 +301,10 @@ def main(argv=None) -> int:
                         help="only time every plant (coupled and uncoupled; warm, and a new process with compilation)")
     parser.add_argument("--optimizers", action="store_true",
                         help="only time the one-step optimisers (stationary, exact, grid) on the paper's experiment")
+    parser.add_argument("--horizon", action="store_true",
+                        help="only time planning H steps ahead (H = 1, 2, 3, 5, 10; newton, the nested solvers, optax)")
     parser.add_argument("--variant-episodes", type=int, default=10000,
-                        help="episodes per condition of --plants and --optimizers")
+                        help="episodes per condition of --plants, --optimizers and --horizon")
     args = parser.parse_args(argv)
     split_host_devices()  # as the carx-jax command does (before JAX starts its backend)
     if args.peer:
@@ -310,10 +312,10 @@ def main(argv=None) -> int:
 
         bench_peer.peer_bench(500 if args.quick else args.peer_episodes, pathlib.Path(args.out))
         return 0
-    if args.plants or args.optimizers:
+    if args.plants or args.optimizers or args.horizon:
         from carx_jax import bench_variants
 
-        for kind in ("plants", "optimizers"):
+        for kind in ("plants", "optimizers", "horizon"):
             if getattr(args, kind):
                 bench_variants.run(kind, 200 if args.quick else args.variant_episodes, pathlib.Path(args.out))
         return 0

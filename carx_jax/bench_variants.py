@@ -1,4 +1,5 @@
-"""``carx-jax-bench --plants`` and ``--optimizers``: the engine's speed on each plant and with each optimiser.
+"""``carx-jax-bench --plants``, ``--optimizers`` and ``--horizon``: the engine's speed on each plant, with
+each one-step optimiser, and planning H steps ahead.
 
 Each case is a config composed as the command line composes it (``carx_jax.load_config``), run
 twice in this process (the first call compiles, the second is warm) with the episodes per
@@ -32,6 +33,21 @@ OPTIMIZERS = (
     ("stationary (default: the grid's argmin from J's stationary points)", ["agent.optimizer=stationary"]),
     ("exact (the continuous minimiser)", ["agent.optimizer=exact"]),
     ("grid (all 999 points)", ["agent.optimizer=grid"]),
+)
+
+
+#: (label, overrides): planning H steps ahead (projected Newton, Jacobi, 3 nested iterations), the
+#: one-step default for reference, and optax's adam at H = 5
+HORIZONS = (
+    ("H = 1, stationary (the default)", ["agent.optimizer=stationary"]),
+    ("H = 1, exact", ["agent.optimizer=exact"]),
+) + tuple(
+    (f"H = {h}, newton, jacobi x 3", ["agent.optimizer=newton", f"agent.horizon={h}"]) for h in (1, 2, 3, 5, 10)
+) + (
+    ("H = 5, newton, gauss_seidel x 3", ["agent.optimizer=newton", "agent.horizon=5",
+                                         "agent.nested.solver=gauss_seidel"]),
+    ("H = 5, newton, team", ["agent.optimizer=newton", "agent.horizon=5", "agent.nested.solver=team"]),
+    ("H = 5, optax adam (200 steps), jacobi x 3", ["agent.optimizer=optax", "agent.horizon=5"]),
 )
 
 
@@ -75,11 +91,11 @@ def time_case(label: str, overrides: list[str], episodes: int, cold: bool) -> di
 
 
 def run(kind: str, episodes: int, out: pathlib.Path) -> dict:
-    cases = {"plants": PLANTS, "optimizers": OPTIMIZERS}[kind]
+    cases = {"plants": PLANTS, "optimizers": OPTIMIZERS, "horizon": HORIZONS}[kind]
     print(f"carx-jax-bench --{kind} on {jax.devices()[0]} ({os.cpu_count()} cores, {len(jax.devices())} devices), "
           f"{episodes} episodes per condition", flush=True)
-    rows = [time_case(label, list(over), episodes, cold=kind == "plants") for label, over in cases]
-    if kind == "optimizers":
+    rows = [time_case(label, list(over), episodes, cold=kind in ("plants", "horizon")) for label, over in cases]
+    if kind in ("optimizers", "horizon"):
         base = rows[0]["episodes_per_s"]
         for r in rows:
             r["throughput_vs_stationary"] = r["episodes_per_s"] / base

@@ -27,11 +27,14 @@ STORED_GROUPS = ("plant", "agent")
 
 
 def register_resolvers() -> None:
-    """OmegaConf resolvers the shipped configs use (``carx_div`` for sweeps at a fixed step time)."""
+    """OmegaConf resolvers the shipped configs use: ``carx_div`` (a / b, for sweeps at a fixed step
+    time) and ``carx_steps`` (round(a / b), a step count for a fixed duration)."""
     from omegaconf import OmegaConf
 
     if not OmegaConf.has_resolver("carx_div"):
         OmegaConf.register_new_resolver("carx_div", lambda a, b: float(a) / float(b))
+    if not OmegaConf.has_resolver("carx_steps"):
+        OmegaConf.register_new_resolver("carx_steps", lambda a, b: int(round(float(a) / float(b))))
 
 
 def base_node() -> dict[str, Any]:

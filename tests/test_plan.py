@@ -111,7 +111,13 @@ def one_step_pair(spec):
         ob = plan.objective(jax.tree.map(lambda leaf: leaf[None], bel), x, G, gm[None], gv[None], eta[None],
                             form="paper", terms=efe.TERMS, forward=ng.forward)
         V, pi = plan.solve(ob, jnp.zeros((1, 1)), spec, np.array([True]), (-1.0, 1.0), coupled=False)
-        return info.efe, V[0, 0], pi.efe[0]
+        # J'' at the plan from the one-step engine's moments (m = m0 + s u, q = q0 + 2 w u + p u^2):
+        # J = A (m - m*)^2 + B (q + 1) - C ln(q + 1) + E u^2, differentiated by hand
+        mom, u = efe.moments(bel, x0, J1), V[0, 0]
+        big_a, big_b, big_c, big_e = 1 / (2 * gv), b / (a - 1) / (2 * gv), 0.5, 0.5 * eta
+        r, dq = mom.q0 + 2 * mom.w * u + mom.p * u * u + 1, 2 * mom.w + 2 * mom.p * u
+        curv = 2 * big_a * mom.s**2 + 2 * big_b * mom.p + 2 * big_e - big_c * (2 * mom.p / r - dq**2 / r**2)
+        return info.efe, V[0, 0], pi.efe[0], pi.u_var[0], curv
 
     return jax.jit(jax.vmap(run))
 
@@ -127,10 +133,16 @@ def test_one_step_plans_reach_the_exact_minimum(rng, optimizer, method, constrai
     spec = plan.PlanSpec(horizon=1, optimizer=optimizer, steps=steps, method=method, constraint=constraint)
     cases = [one_step_case(rng) for _ in range(n_states)]
     args = [jnp.asarray(np.stack([c[k] for c in cases])) for k in range(8)]
-    j_exact, u, j_plan = (np.asarray(a) for a in one_step_pair(spec)(*args))
+    j_exact, u, j_plan, u_var, curv = (np.asarray(a) for a in one_step_pair(spec)(*args))
     assert np.all((u >= -1.0) & (u <= 1.0)) and np.all(np.isfinite(u))
     excess = (j_plan - j_exact) / np.maximum(1.0, np.abs(j_exact))
     assert excess.max() <= 1e-8, (excess.max(), int(np.argmax(excess)))
+    # the Laplace variance is 1 / J''
+    # (negative where J is concave at the plan: a plan at a limit, pushed there by the information gain)
+    ok = np.abs(curv) > 1e-6
+    np.testing.assert_allclose(u_var[ok], 1.0 / curv[ok], rtol=1e-8)
+    assert np.any(curv[ok] < 0) and np.any(curv[ok] > 0)
+    assert ok.sum() > n_states // 2
 
 
 # --------------------------------------------------------------------------- the controller against the oracle
@@ -345,3 +357,20 @@ def test_bad_planning_settings_name_the_field(override, field):
     with pytest.raises(checks.ConfigError) as err:
         carx_jax.load_config([override])
     assert field in str(err.value)
+
+
+def test_a_planning_run_records_the_planner_diagnostics():
+    cfg = carx_jax.load_config(["agent.optimizer=newton", "agent.horizon=2", "episodes=6", "steps=15",
+                                "output.figures=false", "mc.keep_trajectories=6"])
+    res = carx_jax.montecarlo.run(cfg)
+    for name, r in res.items():
+        traj = r.kept
+        for field in ("u_var", "grad_norm", "nested_residual"):
+            assert np.asarray(traj[field]).shape == (6, 15, 2), (name, field)
+        assert np.all(np.isfinite(np.asarray(traj["grad_norm"])))
+        assert np.all(np.asarray(traj["nested_residual"]) >= 0)
+        u = np.asarray(traj["u"])
+        assert np.all(np.abs(u) <= 1.0) and np.any(u != 0.0)
+        assert np.all(np.asarray(r.summaries["finite"]))
+    # coupled agents iterate (their residual is recorded), uncoupled ones need one response
+    assert np.any(np.asarray(res["coupled"].kept["nested_residual"]) > 0)

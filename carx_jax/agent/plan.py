@@ -170,6 +170,32 @@ def cho_solve(cols: list[Array], b: Array) -> Array:
     return jnp.stack(x)
 
 
+def ldl_solve(m: Array, b: Array) -> Array:
+    """m^-1 b for a symmetric m, by an unpivoted L D L' factorisation written out (D may hold
+    negative pivots: m need not be positive definite)."""
+    n = m.shape[-1]
+    idx = jnp.arange(n)
+    cols: list[Array] = []
+    piv: list[Array] = []
+    for j in range(n):
+        col = m[:, j]
+        for k in range(j):
+            col = col - cols[k] * (cols[k][j] * piv[k])
+        piv.append(col[j])
+        cols.append(jnp.where(idx > j, col / col[j], jnp.where(idx == j, 1.0, 0.0)))
+    rem, y = b, []
+    for j in range(n):
+        y.append(rem[j])
+        rem = rem - rem[j] * cols[j]
+    x = [None] * n
+    for j in reversed(range(n)):
+        acc = y[j] / piv[j]
+        for k in range(j + 1, n):
+            acc = acc - cols[j][k] * x[k]
+        x[j] = acc
+    return jnp.stack(x)
+
+
 def projected_gradient(pb: Problem, v: Array, grad: Array) -> Array:
     """v - clip(v - grad): zero exactly at a first-order (KKT) point of the box problem."""
     return v - jnp.clip(v - grad, pb.lo, pb.hi)
@@ -245,7 +271,9 @@ def optax_run(pb: Problem, v0: Array, spec: PlanSpec) -> Array:
 
     schedule = optax.exponential_decay(spec.learning_rate, transition_steps=max(n, 1), decay_rate=1e-4)
     if spec.method == "lbfgs":
-        opt = optax.lbfgs(learning_rate=None)
+        # a bounded backtracking search: under vmap a while loop runs until every episode is done
+        opt = optax.lbfgs(learning_rate=None, linesearch=optax.scale_by_backtracking_linesearch(
+            max_backtracking_steps=12, store_grad=True))
     elif spec.method == "sgd":
         opt = optax.sgd(schedule)
     else:
@@ -394,7 +422,7 @@ class PlanInfo(NamedTuple):
     control, the final projected-gradient norm and the nested iteration's last plan change."""
 
     efe: Array  # J_i(V)
-    u_var: Array  # (Hessian of J_i over the own plan)^-1 [0, 0]; NaN where not positive definite
+    u_var: Array  # (Hessian of J_i over the own plan)^-1 [0, 0]: negative where J_i is not convex there; 0: passive
     grad_norm: Array  # |v_i - clip(v_i - grad_i J_i)|
     nested_residual: Array  # max_t |v_it(last iteration) - v_it(the one before)|
 
@@ -427,12 +455,12 @@ def solve(ob: Objective, warm: Array, spec: PlanSpec, active: np.ndarray, limits
         pb = _own_problem(ob, i, V, lo, hi)
         grad, hess = grad_hess(pb, V[i])
         e1 = jnp.zeros((h,), V.dtype).at[0].set(1.0)
-        u_var = cho_solve(cholesky(hess), e1)[0]
+        u_var = ldl_solve(hess, e1)[0]
         return value(pb, V[i]), u_var, jnp.sqrt(_sum(projected_gradient(pb, V[i], grad) ** 2, 0))
 
     efe, u_var, gnorm = jax.vmap(report)(jnp.arange(n))
     passive = ~jnp.asarray(active)
-    u_var = jnp.where(passive, jnp.nan, u_var)
+    u_var = jnp.where(passive, 0.0, u_var)
     gnorm = jnp.where(passive, 0.0, gnorm)
     return V, PlanInfo(efe=efe, u_var=u_var, grad_norm=gnorm, nested_residual=residual)
 

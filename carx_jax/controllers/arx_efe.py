@@ -65,7 +65,8 @@ class EFETerms:
 class OptConfig:
     """The iterative optimisers of the horizon-H plan (``agent.optimizer`` newton or optax).
 
-    ``steps``: Newton iterations or optax steps (None: 10 for newton, 200 for optax).
+    ``steps``: Newton iterations or optax steps (None: 10 for newton, 200 for optax's adam and sgd,
+    40 for its lbfgs).
     ``restarts``: how many of the start plans (the previous plan shifted by one step, then the
     constant plans u_min/2, 0, u_max/2, u_min, u_max) are optimised; the lowest J wins.
     ``method``/``learning_rate``: the optax optimiser (the rate decays geometrically to 1e-4 of
@@ -181,7 +182,8 @@ class AgentConfig:
 
     def plan_spec(self) -> plan.PlanSpec:
         """The planner's static settings."""
-        steps = self.opt.steps if self.opt.steps is not None else (10 if self.optimizer == "newton" else 200)
+        default = 10 if self.optimizer == "newton" else (40 if self.opt.method == "lbfgs" else 200)
+        steps = self.opt.steps if self.opt.steps is not None else default
         return plan.PlanSpec(horizon=self.horizon, optimizer=self.optimizer, steps=steps, restarts=self.opt.restarts,
                              solver=self.nested.solver, iters=self.nested.iters, method=self.opt.method,
                              learning_rate=self.opt.learning_rate, constraint=self.opt.constraint,
@@ -253,7 +255,7 @@ class PlanStepInfo(NamedTuple):
     pred_var: Array
     surprise: Array
     efe: Array
-    u_var: Array  # the Laplace variance of u_k: (Hessian of J over the own plan)^-1 [0, 0]
+    u_var: Array  # the Laplace variance of u_k: (Hessian of J over the own plan)^-1 [0, 0] (negative: not convex)
     grad_norm: Array  # the final projected-gradient norm of the own plan
     nested_residual: Array  # the last nested iteration's largest plan change
 
