@@ -129,6 +129,36 @@ def test_symmetric_to_working_precision_uses_the_tie_rule(s_j, m_shift):
             assert int(info.index) == minima[0], search
 
 
+def test_a_cross_precision_too_small_to_move_q_uses_the_tie_rule():
+    """mu_j = 0 but w = (Lambda^-1 x0)_j = -1.3e-208 (a precision entry of 2.6e-207): q0 + 2 w u
+    rounds to q0, the computed J is symmetric, and the negative mirror wins (the property tests'
+    second near-tie, where the full and stationary searches once split)."""
+    d, j = 6, 4
+    limits = (jnp.asarray(-0.05), jnp.asarray(0.05))
+    lam = np.diag([4.30017641, 0.300176408, 0.300176408, 0.300176408, 0.300176408, 0.300176408])
+    lam[0, 1:] = lam[1:, 0] = 2.61070973e-207
+    mu = np.array([1.5, 1.5, 1.5, 1.5, 0.0, 1.5])
+    b = belief_from(jnp.asarray(mu), jnp.asarray(lam), jnp.asarray(16.0), jnp.asarray(1.0))
+    x0 = jnp.asarray([0.0625, 1.375, 1.75, 0.0, 0.0, 0.0])
+    p = efe.EFEParams(goal_mean=jnp.asarray(0.0), goal_var=jnp.asarray(10.0**0.5), eta=jnp.asarray(0.0))
+    mom = efe.moments(b, x0, j)
+    assert float(mom.s) == 0.0 and float(mom.w) != 0.0
+    assert bool(efe.exactly_symmetric(mom, limits, p)) and bool(efe.exactly_symmetric(mom, limits))
+    values = np.asarray(efe.efe_grid(b, x0, j, limits, p, n_grid=999))
+    np.testing.assert_array_equal(values, values[::-1])
+    minima = np.flatnonzero(values == values.min())
+    assert len(minima) == 2 and minima[0] + minima[1] == 998
+    for search in ("full", "stationary", "exact"):
+        u, info = efe.act(b, x0, j, limits, p, n_grid=999, search=search)
+        assert float(u) == -0.05, search
+        if search != "exact":
+            assert int(info.index) == minima[0], search
+    # a cross term that does move q breaks it
+    lam[0, 1:] = lam[1:, 0] = 0.3
+    b = belief_from(jnp.asarray(mu), jnp.asarray(lam), jnp.asarray(16.0), jnp.asarray(1.0))
+    assert not bool(efe.exactly_symmetric(efe.moments(b, x0, j), limits, p))
+
+
 def test_a_coefficient_that_moves_the_residual_breaks_the_symmetry():
     """Once mu_j u changes m(u) - m* by a rounding, J is asymmetric and the true side wins."""
     d, j = 6, 4

@@ -132,24 +132,27 @@ def efe_mirrored(mom, half_pos, limits, n, belief, params, form, terms) -> tuple
 
 def exactly_symmetric(mom: Moments, limits: tuple[Array, Array], params: EFEParams | None = None,
                       terms: tuple[str, ...] = TERMS) -> Array:
-    """True while the computed J(u) equals J(-u): w = 0 and c = 0, and the goal residual
-    m(u) - m* rounds to the same number at both limits.
+    """True while the computed J(u) equals J(-u): the range is centred (c = 0), the goal
+    residual m(u) - m* is even in u, and so is q(u) = q0 + 2 w u + p u^2.
 
-    The exact case is mu_j = 0 (every past control 0). The second case is a control
-    coefficient so small against |m0 - m*| that m0 + mu_j u - m* rounds to one number over
-    the whole grid (rounding is monotone, so equal at both ends means equal throughout):
-    J is then symmetric in the arithmetic that computes it, and comparing the two halves
-    would let XLA's per-element rounding pick the side (a mu_j of 3e-166 did, once).
-    Without ``params`` (or with the goal term off) only the exact case counts for mu_j.
+    The exact case is mu_j = 0 and w = 0 (every past control 0). The other case is a
+    coefficient so small that the odd part rounds away: m0 + mu_j u - m* (or q0 + 2 w u)
+    rounds to one number over the whole grid (rounding is monotone, so equal at both ends
+    means equal throughout). J is then symmetric in the arithmetic that computes it, and
+    comparing the two halves would let XLA's per-element rounding pick the side (the
+    property tests found mu_j = 3e-166 and, through a precision entry of 3e-207, w = 1e-207).
+    Without ``params`` (or with the goal term off) only mu_j = 0 makes the goal term even.
     """
     lo, hi = _concrete(limits[0], "u_min"), _concrete(limits[1], "u_max")
-    even = mom.s == 0
+    even_m = mom.s == 0
     if "goal" not in terms:
-        even = jnp.ones_like(even)  # J does not depend on m(u)
+        even_m = jnp.ones_like(even_m)  # J does not depend on m(u)
     elif params is not None:
         residual = lambda u: (mom.m0 + mom.s * u) - params.goal_mean  # noqa: E731
-        even = even | (residual(lo) == residual(hi))
-    return even & (mom.w == 0) & (lo + hi == 0)
+        even_m = even_m | (residual(lo) == residual(hi))
+    linear = lambda u: mom.q0 + 2.0 * mom.w * u  # noqa: E731  (efe_at's order: q0 + 2 w u, then + p u^2)
+    even_q = (mom.w == 0) | (linear(lo) == linear(hi))
+    return even_m & even_q & (lo + hi == 0)
 
 
 def choose_index(j_minus: Array, j_plus: Array, upper: Array, n: int, symmetric: Array) -> tuple[Array, Array]:
