@@ -104,12 +104,23 @@ def value(pb: Problem, v: Array) -> Array:
     return _sum(_sum(per, -1), 0) + _sum(pb.e * v * v, 0)
 
 
-def grad_hess(pb: Problem, v: Array) -> tuple[Array, Array]:
+def hessian_parts(pb: Problem) -> tuple[Array, Array]:
+    """The parts of the Hessian that do not move with v: (F'F per agent and step (K, H, P, P),
+    sum 2a g g' + 2 diag(e) (P, P)). An iterative method computes them once."""
+    ftf = _sum(pb.F[..., :, None] * pb.F[..., None, :], -3)
+    gg = 2.0 * pb.a[:, None, None, None] * (pb.g[..., :, None] * pb.g[..., None, :])
+    return ftf, _sum(_sum(gg, 1), 0) + 2.0 * jnp.diag(pb.e)
+
+
+def grad_hess(pb: Problem, v: Array, parts: tuple[Array, Array] | None = None) -> tuple[Array, Array]:
     """(gradient (P,), Hessian (P, P)) of :func:`value` at v, in closed form:
 
         grad = sum 2a res g + (2b - 2c/r) F'z + 2 e v
         hess = sum 2a g g' + (2b - 2c/r) F'F + (4c/r^2) (F'z)(F'z)' + 2 diag(e),   r = 1 + q.
+
+    ``parts``: :func:`hessian_parts` of ``pb``, if already at hand.
     """
+    ftf, fixed = hessian_parts(pb) if parts is None else parts
     res = pb.d + _apply(pb.g, v)
     z = pb.f + _apply(pb.F, v)
     q = _sum(z * z, -1)
@@ -119,11 +130,8 @@ def grad_hess(pb: Problem, v: Array) -> tuple[Array, Array]:
     u = 4.0 * pb.c[:, None] / (r * r)
     ga = 2.0 * pb.a[:, None] * res
     grad = _sum(_sum(ga[..., None] * pb.g + w[..., None] * y, 1), 0) + 2.0 * pb.e * v
-    ftf = _sum(pb.F[..., :, None] * pb.F[..., None, :], -3)  # (K, H, P, P)
-    gg = pb.g[..., :, None] * pb.g[..., None, :]
     yy = y[..., :, None] * y[..., None, :]
-    per = 2.0 * pb.a[:, None, None, None] * gg + w[..., None, None] * ftf + u[..., None, None] * yy
-    hess = _sum(_sum(per, 1), 0) + 2.0 * jnp.diag(pb.e)
+    hess = fixed + _sum(_sum(w[..., None, None] * ftf + u[..., None, None] * yy, 1), 0)
     return grad, hess
 
 
@@ -230,8 +238,10 @@ def newton(pb: Problem, v0: Array, steps: int) -> Array:
     """
     steps_sizes = jnp.asarray([2.0 ** -k for k in range(LINE_SEARCH)] + [0.0], v0.dtype)
 
+    parts = hessian_parts(pb)
+
     def body(_, v):
-        grad, hess = grad_hess(pb, v)
+        grad, hess = grad_hess(pb, v, parts)
         held = ((v <= pb.lo) & (grad > 0)) | ((v >= pb.hi) & (grad < 0))
         free = ~held
         m = jnp.where(free[:, None] & free[None, :], hess, jnp.eye(v.shape[0], dtype=v.dtype))
@@ -298,7 +308,11 @@ def optax_run(pb: Problem, v0: Array, spec: PlanSpec) -> Array:
         return v, st, jnp.where(better, v, best), jnp.where(better, j, best_j)
 
     j0 = value(pb, v0)
-    _, _, best, _ = jax.lax.fori_loop(0, n, body, (v0, state, v0, jnp.where(jnp.isnan(j0), jnp.inf, j0)))
+    _, _, best, best_j = jax.lax.fori_loop(0, n, body, (v0, state, v0, jnp.where(jnp.isnan(j0), jnp.inf, j0)))
+    if barrier:  # the barrier keeps the iterates inside: a control it left near a limit is tried at the limit
+        near = 1e-3 * width
+        snapped = jnp.where(best - pb.lo < near, pb.lo, jnp.where(pb.hi - best < near, pb.hi, best))
+        best = jnp.where(value(pb, snapped) < best_j, snapped, best)
     return best
 
 
