@@ -51,6 +51,11 @@ HORIZONS = (
 )
 
 
+#: the case of issue 10's speed target (20 000 episodes in under 60 s, compilation included): also
+#: timed in a new process
+HORIZON_TARGET = "H = 5, newton, jacobi x 3"
+
+
 def _config(overrides: list[str], episodes: int):
     import carx_jax
 
@@ -94,7 +99,8 @@ def run(kind: str, episodes: int, out: pathlib.Path) -> dict:
     cases = {"plants": PLANTS, "optimizers": OPTIMIZERS, "horizon": HORIZONS}[kind]
     print(f"carx-jax-bench --{kind} on {jax.devices()[0]} ({os.cpu_count()} cores, {len(jax.devices())} devices), "
           f"{episodes} episodes per condition", flush=True)
-    rows = [time_case(label, list(over), episodes, cold=kind in ("plants", "horizon")) for label, over in cases]
+    rows = [time_case(label, list(over), episodes, cold=kind == "plants" or label == HORIZON_TARGET)
+            for label, over in cases]
     if kind in ("optimizers", "horizon"):
         base = rows[0]["episodes_per_s"]
         for r in rows:

@@ -133,7 +133,7 @@ def test_a_cross_precision_too_small_to_move_q_uses_the_tie_rule():
     """mu_j = 0 but w = (Lambda^-1 x0)_j = -1.3e-208 (a precision entry of 2.6e-207): q0 + 2 w u
     rounds to q0, the computed J is symmetric, and the negative mirror wins (the property tests'
     second near-tie, where the full and stationary searches once split)."""
-    d, j = 6, 4
+    j = 4
     limits = (jnp.asarray(-0.05), jnp.asarray(0.05))
     lam = np.diag([4.30017641, 0.300176408, 0.300176408, 0.300176408, 0.300176408, 0.300176408])
     lam[0, 1:] = lam[1:, 0] = 2.61070973e-207

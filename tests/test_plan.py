@@ -211,7 +211,10 @@ CASES = {
 }
 
 
-@pytest.mark.parametrize("case", list(CASES))
+QUICK = ("coupled-2", "passive-2-team")
+
+
+@pytest.mark.parametrize("case", [c if c in QUICK else pytest.param(c, marks=SLOW) for c in CASES])
 def test_controller_objective_matches_the_oracle(case):
     """The engine's J at its plan, its prediction, its plan's limits, against the rolled-forward oracle."""
     n, horizon, actuated, agent = CASES[case]
@@ -243,8 +246,8 @@ def _scipy_best(fun, n_vars, rng, starts=40):
     return best
 
 
-@pytest.mark.parametrize("case,seed", [("uncoupled-2", 21), pytest.param("uncoupled-2", 22, marks=SLOW),
-                                       ("passive-2-team", 23)])
+@pytest.mark.parametrize("case,seed", [pytest.param("uncoupled-2", 21, marks=SLOW),
+                                       pytest.param("uncoupled-2", 22, marks=SLOW), ("passive-2-team", 23)])
 def test_plans_reach_the_best_of_a_scipy_multistart(case, seed):
     """H > 1: each uncoupled agent's plan (or the team's plan) is as good as L-BFGS-B from 40 starts."""
     n, horizon, actuated, agent = CASES[case]
