@@ -1,0 +1,3 @@
+- +sweep=horizon
+- agent.horizon=1
+- episodes=1000

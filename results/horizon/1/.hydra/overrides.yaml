@@ -1,0 +1,3 @@
+- agent.horizon=2
+- +sweep=horizon
+- episodes=1000

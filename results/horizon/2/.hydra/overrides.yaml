@@ -1,0 +1,3 @@
+- agent.horizon=3
+- +sweep=horizon
+- episodes=1000

@@ -1,0 +1,3 @@
+- agent.horizon=5
+- +sweep=horizon
+- episodes=1000

@@ -1,0 +1,4 @@
+- plant.substeps=60
+- agent.horizon=1
+- +sweep=horizon_dt
+- episodes=300

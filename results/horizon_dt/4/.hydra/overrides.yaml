@@ -1,0 +1,4 @@
+- plant.substeps=120
+- agent.horizon=3
+- +sweep=horizon_dt
+- episodes=300
