@@ -75,7 +75,10 @@ def _same_share(old, new):
 #: Keys added to the config after the recording, with the values that keep the recorded behaviour
 #: (``stats.reference`` names the reference condition: any value)
 ADDED = {"plant": {"process_noise_var": 0.0, "actuated": []},
-         "agent": {"coupling": "full", "memory_other_u": 0, "optimizer": "stationary"},
+         "agent": {"coupling": "full", "memory_other_u": 0, "optimizer": "stationary", "horizon": 1,
+                   "opt": {"steps": None, "restarts": 6, "method": "adam", "learning_rate": 0.05,
+                           "constraint": "project", "barrier": [1e-2, 1e-10]},
+                   "nested": {"solver": "jacobi", "iters": 3}},
          "stats": {"reference": None}}
 
 
