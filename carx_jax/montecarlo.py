@@ -117,12 +117,13 @@ def run_in_session(cfgs: list[ExperimentConfig], run_dirs: list, *, vectorize: b
                 for h, o, g, a in zip(host, outs, plan.groups, accs)]
         if index == first:
             compile_seconds = time.perf_counter() - t0  # the first call compiles (or loads the cache)
-            progress.start_rate()
         pending = launch(index + 1, accs) if index + 1 < n_chunks else None
         for k, job in enumerate(jobs):
             mine = [(jax.tree.map(lambda a, k=k: a[k], h), a[k]) for h, a in host] if plan.jobs else host
             job.add(index, lo, hi, mine, kept_here)
         progress.update(hi - lo, label)
+        if index == first:  # the rate counts the chunks after the first (which compiled)
+            progress.start_rate()
         io.check_stop()  # between chunks: every completed chunk is on disk
     progress.close()
     seconds = time.perf_counter() - t0

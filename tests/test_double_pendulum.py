@@ -260,6 +260,23 @@ def test_default_limits_hold_the_offset_pose_with_margin():
     np.testing.assert_allclose(states[-1], [0.5, 0.5, 0.0, 0.0], atol=1e-12)  # an equilibrium
 
 
+
+def test_the_acrobot_rests_only_where_the_centre_of_mass_hangs_below_the_pivot():
+    """docs/plants.md: with no shoulder torque the statics are mu1 sin(theta1) + mu2 sin(theta2) = 0.
+    The pose (-0.10124, asin(3 sin 0.10124)) is held by u2 = mu2 sin(theta2); at (0.5, 0.5) no elbow
+    torque holds it (link 1 falls back), and with default rods mu1 = 3 mu2."""
+    cfg = dp.AcrobotConfig(obs_noise_var=0.0)
+    p = rods(cfg)
+    assert p.mu1 == pytest.approx(3.0 * p.mu2, rel=1e-15)
+    th1 = -0.10124
+    th2 = float(np.arcsin(-p.mu1 / p.mu2 * np.sin(th1)))
+    u2 = p.mu2 * np.sin(th2)
+    states = engine_run(cfg, (th1, th2, 0.0, 0.0), np.tile([0.0, u2], (50, 1)))
+    np.testing.assert_allclose(states[-1], [th1, th2, 0.0, 0.0], atol=1e-12)  # an equilibrium
+    for u2 in np.linspace(cfg.u_min, cfg.u_max, 13):  # (0.5, 0.5): link 1 leaves its angle whatever u2
+        states = engine_run(cfg, (0.5, 0.5, 0.0, 0.0), np.tile([0.0, u2], (10, 1)))
+        assert np.max(np.abs(states[:, :2] - 0.5)) > 0.05
+
 # --------------------------------------------------------------------------- presets and runs
 
 

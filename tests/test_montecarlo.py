@@ -215,6 +215,23 @@ def test_progress_bar_and_log_lines(caplog):
     assert [r.getMessage().split(",")[0] for r in caplog.records] == ["y: 10/10 episodes"]
 
 
+
+def test_progress_rate_counts_the_chunks_after_the_compiling_one(caplog):
+    """The first chunk (100 s with compilation) is not counted in the rate that follows it: two
+    more chunks of 10 episodes in 1 s each give 10 episodes/s and 1 s per 10 episodes left."""
+    import logging
+
+    clock = iter([0.0, 100.0, 100.0, 101.0, 102.0]).__next__
+    with caplog.at_level(logging.INFO, logger="carx_jax.montecarlo"):
+        p = mc.Progress(40, "log", every_s=0.0, clock=clock)  # t = 0
+        p.update(10, "z")  # t = 100: the first chunk, compilation included
+        p.start_rate()  # t = 100
+        p.update(10, "z")  # t = 101
+        p.update(10, "z")  # t = 102
+    lines = [r.getMessage() for r in caplog.records]
+    assert lines[0] == "z: 10/40 episodes, 0 episodes/s (so far, compilation included), 300.0 s left"
+    assert lines[1:] == ["z: 20/40 episodes, 10 episodes/s, 2.0 s left", "z: 30/40 episodes, 10 episodes/s, 1.0 s left"]
+
 @pytest.mark.slow
 def test_sharded_over_two_host_devices_gives_the_same_numbers(tmp_path):
     code = (
