@@ -81,7 +81,8 @@ BAD = [
     (["plant.integrator=rk4"], "plant.integrator", "'rk4'", "must be one of verlet, exact, legacy"),
     (["plant.name=pendulum"], "plant.name", "'pendulum'", "must be one of msd_chain"),
     (["plant=pendulum"], "plant", "'pendulum'", "must be one of acrobot, double_pendulum, msd, pendubot"),
-    (["experiment=paper"], "experiment", "'paper'", "must be one of acrobot, baselines, baselines_chain3, baselines_published, chain_n2, chain_n3, chain_n4, chain_n6, chain_n8, double_pendulum, double_pendulum_swing_up, published_code"),
+    (["experiment=paper"], "experiment", "'paper'", "must be one of acrobot, acrobot_team, baselines, baselines_chain3, baselines_published, chain_n2, "
+     "chain_n3, chain_n4, chain_n6, chain_n8, double_pendulum, double_pendulum_swing_up, published_code, quantisation"),
     (["sweep=noise"], "sweep", "'noise'", "add it with +sweep=noise"),
     (["dtype=float16"], "dtype", "'float16'", "must be one of float64, float32"),
     (["agent.grid_search=random"], "agent.grid_search", "'random'", "must be one of full, stationary"),
