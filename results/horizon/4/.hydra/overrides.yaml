@@ -1,0 +1,3 @@
+- +sweep=horizon
+- episodes=1000
+- agent.horizon=10
