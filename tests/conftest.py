@@ -28,8 +28,16 @@ _SLOW_CASES = (
 )
 
 
+#: Tests measured at 2 s or more in the quick tier (tests/tier.py writes the list).
+with open(os.path.join(os.path.dirname(__file__), "timed_slow.txt")) as _fh:
+    _TIMED_SLOW = frozenset(s for s in (x.strip() for x in _fh) if s and not s.startswith("#"))
+
+
 def pytest_collection_modifyitems(items):
     for item in items:
+        if item.nodeid in _TIMED_SLOW or item.nodeid.removeprefix("tests/") in _TIMED_SLOW:
+            item.add_marker(pytest.mark.slow)
+            continue
         for prefix, parts in _SLOW_CASES:
             if prefix in item.nodeid and any(p in item.nodeid.split("[", 1)[1] for p in parts):
                 item.add_marker(pytest.mark.slow)
