@@ -93,8 +93,11 @@ def test_slurm_multirun_matches_the_basic_launcher(slurm, tmp_path):
     assert "--gpus-per-node" not in script, script
     for k in range(len(NOISE)):
         task = f"{array}_{k}"
-        assert re.search(rf"sched: Allocate JobId={task}\(\d+\) NodeList={slurm.node} #CPUs=1 "
-                         rf"Partition={slurm.partition}", ctld), (task, ctld[-3000:])
+        # started by the main scheduler ("sched: Allocate ... #CPUs=1") or, when it gets there first, by the
+        # backfill scheduler ("sched/backfill: _start_job: Started ... in PARTITION on NODE"): which one is timing
+        main = rf"sched: Allocate JobId={task}\(\d+\) NodeList={slurm.node} #CPUs=1 Partition={slurm.partition}"
+        backfill = rf"sched/backfill: _start_job: Started JobId={task}\(\d+\) in {slurm.partition} on {slurm.node}"
+        assert re.search(main, ctld) or re.search(backfill, ctld), (task, ctld[-3000:])
         assert re.search(rf"_job_complete: JobId={task}\(\d+\) WEXITSTATUS 0", ctld), (task, ctld[-3000:])
         # submitit's log of the task, written from inside the allocation (SLURM_ARRAY_* in its environment)
         task_log = (tmp_path / "slurm" / ".submitit" / task / f"{task}_0_log.out").read_text()
