@@ -62,13 +62,12 @@ def rows(arrays: dict, pairs: list[tuple[str, str]]) -> list[dict]:
     return out
 
 
-def markdown(table: list[dict], run: str) -> str:
+def markdown(table: list[dict], run: str, pairs: list[tuple[str, str]]) -> str:
     lines = [f"# Paired comparisons: {run}", "",
              "diff = second - first per episode (episodes finite in both), mean with its 95% CI; lower is "
              "better, so diff < 0 means the second condition did better; `second better`: the share of "
              "episodes where it is strictly lower. Regenerate: `python -m carx_jax.report.pairs " + run
-             + " " + " ".join(f"--pair {p}" for p in dict.fromkeys(
-                 r["pair"].replace(" - ", ":") for r in table)) + "`.", "",
+             + " " + " ".join(f"--pair {b}:{a}" for b, a in pairs) + "`.", "",
              "| second - first | agent | metric | first | second | diff [95% CI] | second better | sign-test p |",
              "|---|---|---|---|---|---|---|---|"]
     for r in table:
@@ -104,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(str(err))
     out = pathlib.Path(args.out) if args.out else run / "pairs.md"
     with atomic_path(out) as tmp:
-        pathlib.Path(tmp).write_text(markdown(table, args.run))
+        pathlib.Path(tmp).write_text(markdown(table, args.run, pairs))
     print(f"wrote {out} ({len(table)} rows)")
     return 0
 
