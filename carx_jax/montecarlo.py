@@ -21,7 +21,7 @@ import numpy as np
 
 from carx_jax import io
 from carx_jax.config import ExperimentConfig
-from carx_jax.engine import runfolder
+from carx_jax.engine import program, runfolder
 from carx_jax.engine.collect import ConditionResult, Fields, Job
 from carx_jax.engine.plan import compile_plan, device_acc, make_plan, vectorizable
 from carx_jax.engine.program import clear_compiled  # noqa: F401
@@ -91,9 +91,11 @@ def run_in_session(cfgs: list[ExperimentConfig], run_dirs: list, *, vectorize: b
     acc = device_acc(plan, [j.acc for j in jobs])
     if first < n_chunks:
         prog = compile_plan(plan, acc)
-        constants = prog.prepare(plan.plant_params)
+        counts = {min(size, cfg.episodes - k * size) for k in range(first, n_chunks)}
+        fixed = program.resident_inputs(prog, plan.plant_params, [g.params for g in plan.groups], plan.goal,
+                                        plan.tol, counts)
         io.check_stop()  # a signal during the compilation: stop before the first chunk
-    seed = jnp.uint32(cfg.seed)
+        seed = jax.device_put(jnp.uint32(cfg.seed), prog.noise.input_shardings[0][0])
 
     def launch(index: int, accs):
         """Start chunk ``index`` (JAX dispatches asynchronously: it runs while we store the previous one)."""
@@ -101,9 +103,9 @@ def run_in_session(cfgs: list[ExperimentConfig], run_dirs: list, *, vectorize: b
         ids = np.arange(lo, lo + plan.batch)
         n_real = min(size, cfg.episodes - lo)
         ids[n_real:] = lo + n_real - 1  # pad with the last episode
-        noise = prog.noise(seed, jnp.asarray(ids, jnp.uint32))
-        outs = [run(plan.plant_params, constants, g.params, plan.goal, noise, plan.tol, jnp.int32(n_real))
-                for run, g in zip(prog.runs, plan.groups)]
+        noise = prog.noise(seed, jax.device_put(ids.astype(np.uint32), fixed.ids))
+        outs = [run(fixed.plant_params, fixed.constants, cp, fixed.goal, noise, fixed.settle_tol, fixed.n_real[n_real])
+                for run, cp in zip(prog.runs, fixed.group_params)]
         return [(o, fold(a, o.records, o.valid)) for o, fold, a in zip(outs, prog.folds, accs)]
 
     pending = launch(first, acc) if first < n_chunks else None
@@ -111,13 +113,14 @@ def run_in_session(cfgs: list[ExperimentConfig], run_dirs: list, *, vectorize: b
         lo, hi = index * size, min((index + 1) * size, cfg.episodes)
         kept_here = lo < plan.keep
         outs, accs = [o for o, _ in pending], [a for _, a in pending]
+        # the next chunk is queued before this one is read back, so the devices never wait for the host
+        pending = launch(index + 1, accs) if index + 1 < n_chunks else None
         # the trajectories cross to the host only when the chunk holds kept episodes, and only those
         host = jax.tree.map(np.asarray, [o._replace(kept=None, records=None, valid=None) for o in outs])
         host = [(h._replace(kept=_kept_lanes(o.kept, plan, g.size) if kept_here else None), a)
                 for h, o, g, a in zip(host, outs, plan.groups, accs)]
         if index == first:
             compile_seconds = time.perf_counter() - t0  # the first call compiles (or loads the cache)
-        pending = launch(index + 1, accs) if index + 1 < n_chunks else None
         for k, job in enumerate(jobs):
             mine = [(jax.tree.map(lambda a, k=k: a[k], h), a[k]) for h, a in host] if plan.jobs else host
             job.add(index, lo, hi, mine, kept_here)

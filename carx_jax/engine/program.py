@@ -174,9 +174,44 @@ def compile_programs(plant: plants.Plant, groups: list[Group], steps: int, dtype
     return _COMPILED[key]
 
 
+class Resident(NamedTuple):
+    """A run's unchanging inputs, already where the compiled programs read them."""
+
+    plant_params: Any
+    constants: Any
+    group_params: tuple
+    goal: Any
+    settle_tol: Any
+    n_real: dict  # episodes in a chunk -> that count as a placed int32 scalar
+    ids: Any  # the sharding the noise program takes the episode ids in
+
+
+def resident_inputs(prog: Programs, plant_params, group_params: list, goal, settle_tol, counts) -> Resident:
+    """Place the inputs that every chunk passes unchanged (the plant's params, its constants, each
+    group's params, the goal, the settling tolerance, and the real-episode counts the chunks use)
+    on the devices, with the shardings the compiled runs take them in, once per run.
+
+    A compiled program given a host array, or an array on one device when it runs on several,
+    copies it to its devices at every call: with many chunks of a cheap controller that copying
+    was a sizeable share of a run (``lqg``: 20 parameter arrays per chunk). The values are the
+    same, so are the results."""
+    constants = prog.prepare(plant_params)
+    shardings = prog.runs[0].input_shardings[0]
+
+    def put(tree, spec):
+        return jax.tree.map(lambda a, s: a if s is None else jax.device_put(a, s), tree, spec,
+                            is_leaf=lambda x: x is None)
+
+    params = tuple(put(cp, run.input_shardings[0][2]) for cp, run in zip(group_params, prog.runs))
+    n_real = {int(n): jax.device_put(jnp.int32(n), shardings[6]) for n in counts}
+    return Resident(put(plant_params, shardings[0]), constants, params, put(goal, shardings[3]),
+                    put(settle_tol, shardings[5]), n_real, prog.noise.input_shardings[0][1])
+
+
 def clear_compiled() -> None:
     """Forget the compiled chunk programs: the next run compiles (or loads the cache) again."""
     _COMPILED.clear()
 
 
-__all__ = ["ChunkOutput", "Noise", "Programs", "clear_compiled", "compile_programs", "program_functions"]
+__all__ = ["ChunkOutput", "Noise", "Programs", "Resident", "clear_compiled", "compile_programs", "program_functions",
+           "resident_inputs"]
