@@ -155,7 +155,8 @@ def _summary_means(results) -> dict[str, float]:
 
 
 def time_conditions(names, episodes: int = 5000, skip_unfit: bool = False) -> list[dict]:
-    """Each condition preset alone on the paper's plant: first call and warm episodes/s (``--conditions``).
+    """Each condition preset alone on the paper's plant: first call and warm episodes/s (``--conditions``;
+    the best of three warm calls where one takes under 5 s).
 
     With ``skip_unfit`` a preset made for another plant (``pid_chain3``'s three gains) is skipped with a
     line saying why; otherwise its ConfigError stops the benchmark before anything is timed.
@@ -163,9 +164,10 @@ def time_conditions(names, episodes: int = 5000, skip_unfit: bool = False) -> li
     from carx_jax.checks import ConfigError
 
     rows = []
-    for name in names:
+    for entry in names:
+        name, chunk = _condition_entry(entry)
         try:
-            cfg = dataclasses.replace(_cfg(episodes), conditions=(name,))
+            cfg = dataclasses.replace(_cfg(episodes, chunk=chunk), conditions=(name,))
             controllers.build(cfg.condition(name).controller, cfg.settings(name), cfg.context(name))
         except ConfigError as err:
             if not skip_unfit:
@@ -173,18 +175,36 @@ def time_conditions(names, episodes: int = 5000, skip_unfit: bool = False) -> li
             print(f"  {name:>20}: skipped, it does not fit the paper's plant ({err})", flush=True)
             continue
         first, warm = first_and_warm(cfg)
+        for _ in range(2 if warm < 5.0 else 0):  # best of three warm calls where they are quick (a shared VM)
+            t0 = time.perf_counter()
+            montecarlo.run(cfg)
+            warm = min(warm, time.perf_counter() - t0)
         controller = cfg.conditions[0].controller
-        rows.append({"condition": name, "controller": controller, "episodes": episodes, "first_call_s": first,
-                     "warm_s": warm, "episodes_per_s": episodes / warm})
-        print(f"  {name:>20} ({controller}): first call {first:6.2f} s, warm {warm:6.3f} s, "
+        rows.append({"condition": name, "controller": controller, "episodes": episodes,
+                     "chunk_size": cfg.mc.chunk_size, "first_call_s": first, "warm_s": warm,
+                     "episodes_per_s": episodes / warm})
+        label = name if chunk is None else f"{name} @ chunk {chunk}"
+        print(f"  {label:>20} ({controller}): first call {first:6.2f} s, warm {warm:6.3f} s, "
               f"{episodes / warm:10,.0f} episodes/s", flush=True)
-    ref = next((r for r in rows if r["condition"] == "coupled"), None)
+    ref = next((r for r in rows if r["condition"] == "coupled" and r["chunk_size"] == _cfg(episodes).mc.chunk_size),
+               None)
     if ref is not None:
         for r in rows:
             r["throughput_vs_coupled"] = r["episodes_per_s"] / ref["episodes_per_s"]
         print("  episodes/s against coupled (the paper agent): " + ", ".join(
-            f"{r['condition']} {r['throughput_vs_coupled']:.1f}x" for r in rows), flush=True)
+            f"{r['condition']}{'' if r['chunk_size'] == ref['chunk_size'] else ' @ ' + str(r['chunk_size'])} "
+            f"{r['throughput_vs_coupled']:.1f}x" for r in rows), flush=True)
     return rows
+
+
+def _condition_entry(entry: str) -> tuple[str, int | None]:
+    """``name`` or ``name@chunk`` (a condition timed with ``mc.chunk_size=chunk``)."""
+    if "@" not in entry:
+        return entry, None
+    name, _, chunk = entry.partition("@")
+    if not chunk.isdigit() or int(chunk) < 1:
+        raise SystemExit(f"carx-jax-bench: --conditions entry {entry!r}: the chunk after '@' must be an integer >= 1")
+    return name, int(chunk)
 
 
 def float32_drift(episodes: int) -> dict:
@@ -287,7 +307,8 @@ def main(argv=None) -> int:
         help="also run this many episodes per condition in a new process and report its peak memory",
     )
     parser.add_argument("--conditions", default="all",
-                        help="condition presets to time one by one (comma separated, 'all' or 'none'; default all)")
+                        help="condition presets to time one by one (comma separated, 'all' or 'none'; default all); "
+                             "name@N times that preset with mc.chunk_size=N")
     parser.add_argument("--condition-episodes", type=int, default=20000, help="episodes of each timed condition")
     parser.add_argument("--only-conditions", action="store_true",
                         help="only time the condition presets one by one (writes conditions.json)")
