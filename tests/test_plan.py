@@ -68,7 +68,7 @@ def test_value_gradient_and_hessian_match_numpy_and_finite_differences(rng):
                           - np.asarray(plan.grad_hess(pb, jnp.asarray(v - h * e))[0])) / (2 * h) for e in np.eye(5)])
         np.testing.assert_allclose(hess, fd_h, rtol=1e-6, atol=1e-6)
         np.testing.assert_array_equal(hess, hess.T)
-        np.testing.assert_allclose(np.asarray(plan.grad_hess_grad(pb, jnp.asarray(v))), grad, rtol=1e-14, atol=1e-14)
+        np.testing.assert_allclose(np.asarray(plan.gradient(pb, jnp.asarray(v))), grad, rtol=1e-14, atol=1e-14)
 
 
 def test_modified_cholesky_solves_and_makes_a_descent_direction(rng):

@@ -121,18 +121,29 @@ def grad_hess(pb: Problem, v: Array, parts: tuple[Array, Array] | None = None) -
     ``parts``: :func:`hessian_parts` of ``pb``, if already at hand.
     """
     ftf, fixed = hessian_parts(pb) if parts is None else parts
-    res = pb.d + _apply(pb.g, v)
-    z = pb.f + _apply(pb.F, v)
-    q = _sum(z * z, -1)
-    r = 1.0 + q
-    y = _sum(pb.F * z[..., None], -2)  # F'z: (K, H, P)
-    w = 2.0 * pb.b[:, None] - 2.0 * pb.c[:, None] / r
+    grad, y, w, r = _gradient_terms(pb, v)
     u = 4.0 * pb.c[:, None] / (r * r)
-    ga = 2.0 * pb.a[:, None] * res
-    grad = _sum(_sum(ga[..., None] * pb.g + w[..., None] * y, 1), 0) + 2.0 * pb.e * v
     yy = y[..., :, None] * y[..., None, :]
     hess = fixed + _sum(_sum(w[..., None, None] * ftf + u[..., None, None] * yy, 1), 0)
     return grad, hess
+
+
+def gradient(pb: Problem, v: Array) -> Array:
+    """The gradient alone (what the first-order methods use): no Hessian is formed."""
+    return _gradient_terms(pb, v)[0]
+
+
+def _gradient_terms(pb: Problem, v: Array) -> tuple[Array, Array, Array, Array]:
+    """(gradient, F'z (K, H, P), 2b - 2c/r (K, H), r (K, H)): the gradient and the pieces of it the
+    Hessian reuses."""
+    res = pb.d + _apply(pb.g, v)
+    z = pb.f + _apply(pb.F, v)
+    r = 1.0 + _sum(z * z, -1)
+    y = _sum(pb.F * z[..., None], -2)  # F'z: (K, H, P)
+    w = 2.0 * pb.b[:, None] - 2.0 * pb.c[:, None] / r
+    ga = 2.0 * pb.a[:, None] * res
+    grad = _sum(_sum(ga[..., None] * pb.g + w[..., None] * y, 1), 0) + 2.0 * pb.e * v
+    return grad, y, w, r
 
 
 # --------------------------------------------------------------------------- small dense algebra
@@ -276,7 +287,7 @@ def optax_run(pb: Problem, v0: Array, spec: PlanSpec) -> Array:
         return value(pb, v) - mu * _sum(logs, 0)
 
     def barrier_grad(v, mu):
-        g = grad_hess_grad(pb, v)
+        g = gradient(pb, v)
         return g - mu * jnp.where(box, 1.0 / jnp.where(box, v - pb.lo, 1.0) - 1.0 / jnp.where(box, pb.hi - v, 1.0), 0.0)
 
     schedule = optax.exponential_decay(spec.learning_rate, transition_steps=max(n, 1), decay_rate=1e-4)
@@ -295,7 +306,7 @@ def optax_run(pb: Problem, v0: Array, spec: PlanSpec) -> Array:
         v, st, best, best_j = carry
         mu = mu0 * decay ** k if barrier else 0.0
         obj = (lambda t: barrier_value(t, mu)) if barrier else (lambda t: value(pb, t))
-        g = barrier_grad(v, mu) if barrier else grad_hess_grad(pb, v)
+        g = barrier_grad(v, mu) if barrier else gradient(pb, v)
         if spec.method == "lbfgs":
             upd, st = opt.update(g, st, v, value=obj(v), grad=g, value_fn=obj)
         else:
@@ -314,17 +325,6 @@ def optax_run(pb: Problem, v0: Array, spec: PlanSpec) -> Array:
         snapped = jnp.where(best - pb.lo < near, pb.lo, jnp.where(pb.hi - best < near, pb.hi, best))
         best = jnp.where(value(pb, snapped) < best_j, snapped, best)
     return best
-
-
-def grad_hess_grad(pb: Problem, v: Array) -> Array:
-    """The gradient alone (what the first-order methods use): no Hessian is formed."""
-    res = pb.d + _apply(pb.g, v)
-    z = pb.f + _apply(pb.F, v)
-    r = 1.0 + _sum(z * z, -1)
-    y = _sum(pb.F * z[..., None], -2)
-    w = 2.0 * pb.b[:, None] - 2.0 * pb.c[:, None] / r
-    ga = 2.0 * pb.a[:, None] * res
-    return _sum(_sum(ga[..., None] * pb.g + w[..., None] * y, 1), 0) + 2.0 * pb.e * v
 
 
 def starts(pb: Problem, warm: Array, count: int) -> Array:

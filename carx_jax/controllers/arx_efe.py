@@ -195,9 +195,7 @@ class AgentConfig:
         points beside J's stationary points: the same choice) or exact (no grid)."""
         if self.optimizer == "exact":
             return "exact"
-        if self.planning:
-            return self.grid_search  # unused: the planner takes no grid
-        return "full" if self.optimizer == "grid" else self.grid_search
+        return "full" if self.optimizer == "grid" else self.grid_search  # (the planners take no grid)
 
     @property
     def topology(self) -> str:
