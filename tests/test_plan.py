@@ -125,10 +125,14 @@ def one_step_pair(spec):
 @pytest.mark.parametrize("optimizer,method,constraint,n_states", [
     ("newton", "adam", "project", 3000),
     pytest.param("optax", "adam", "project", 500, marks=SLOW),
-    # open: with the barrier, adam misses the exact minimum by 1.5e-5 (relative) on 1 of these 500 states
-    # (measured 2026-12-17; the barrier's early weight can steer every start to another basin)
+    # open: with the barrier, adam misses the exact minimum by 1.5e-5 (relative) on 1 of these 500 states.
+    # Diagnosed 2026-12-17 (state 347): not another basin. The plan stops at u = 0.92129, 1.0e-3 short of
+    # the exact minimiser 0.92230 in the same basin, where J'' is about 30. Adam's step, decaying
+    # geometrically to 1e-4 of the learning rate over the 400 steps, no longer closes the gap once the
+    # barrier's weight has fallen. The snap to a limit does not apply: the minimum is interior.
     pytest.param("optax", "adam", "barrier", 500, marks=[SLOW, pytest.mark.xfail(
-        strict=True, reason="adam with the log barrier: 1.5e-5 relative excess on 1 of 500 states (open)")]),
+        strict=True, reason="adam with the log barrier: 1.5e-5 relative excess on 1 of 500 states, a "
+                            "convergence shortfall in the right basin (open)")]),
 ])
 def test_one_step_plans_reach_the_exact_minimum(rng, optimizer, method, constraint, n_states):
     """H = 1: the iterative optimisers reach the exact one-step minimiser's J within 1e-8 relative."""
