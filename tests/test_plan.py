@@ -127,9 +127,10 @@ def one_step_pair(spec):
     pytest.param("optax", "adam", "project", 500, marks=SLOW),
     # open: with the barrier, adam misses the exact minimum by 1.5e-5 (relative) on 1 of these 500 states.
     # Diagnosed 2026-12-17 (state 347): not another basin. The plan stops at u = 0.92129, 1.0e-3 short of
-    # the exact minimiser 0.92230 in the same basin, where J'' is about 30. Adam's step, decaying
-    # geometrically to 1e-4 of the learning rate over the 400 steps, no longer closes the gap once the
-    # barrier's weight has fallen. The snap to a limit does not apply: the minimum is interior.
+    # the exact minimiser 0.92230 in the same basin, where J'' is about 30, and the minimum is interior
+    # (the snap to a limit does not apply). It is adam's step budget, not the barrier's schedule: with
+    # 1600 steps it reaches 7.5e-11; starting the barrier at 1e-4 instead of 1e-2 still leaves 1.4e-5;
+    # learning_rate 0.2 instead of 0.05 leaves 1.8e-5.
     pytest.param("optax", "adam", "barrier", 500, marks=[SLOW, pytest.mark.xfail(
         strict=True, reason="adam with the log barrier: 1.5e-5 relative excess on 1 of 500 states, a "
                             "convergence shortfall in the right basin (open)")]),
