@@ -89,16 +89,22 @@ def cold_process(episodes: int = 10000, cache: str = "off") -> dict:
     return {"episodes_per_condition": episodes, "compile_cache": cache, "wall_s": new_process_seconds(code)}
 
 
-def first_and_warm(cfg) -> tuple[float, float]:
+def first_and_warm(cfg, best_of: int = 1, quick_s: float = 5.0) -> tuple[float, float]:
     """Seconds of a first call of ``montecarlo.run(cfg)`` (compiled programs forgotten first, so it
-    compiles) and of a second, warm one."""
+    compiles) and of a warm one: the best of ``best_of`` warm calls where the first warm call takes
+    under ``quick_s`` (a shared VM varies by 10-20%), else that one call."""
     clear_compiled()
     t0 = time.perf_counter()
     montecarlo.run(cfg)
     first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    montecarlo.run(cfg)
-    return first, time.perf_counter() - t0
+    warm = float("inf")
+    for _ in range(best_of):
+        t0 = time.perf_counter()
+        montecarlo.run(cfg)
+        warm = min(warm, time.perf_counter() - t0)
+        if warm >= quick_s:
+            break
+    return first, warm
 
 
 def new_process_seconds(code: str) -> float:
@@ -163,6 +169,7 @@ def time_conditions(names, episodes: int = 5000, skip_unfit: bool = False) -> li
     """
     from carx_jax.checks import ConfigError
 
+    default_chunk = _cfg(episodes).mc.chunk_size
     rows = []
     for entry in names:
         name, chunk = _condition_entry(entry)
@@ -174,11 +181,7 @@ def time_conditions(names, episodes: int = 5000, skip_unfit: bool = False) -> li
                 raise
             print(f"  {name:>20}: skipped, it does not fit the paper's plant ({err})", flush=True)
             continue
-        first, warm = first_and_warm(cfg)
-        for _ in range(2 if warm < 5.0 else 0):  # best of three warm calls where they are quick (a shared VM)
-            t0 = time.perf_counter()
-            montecarlo.run(cfg)
-            warm = min(warm, time.perf_counter() - t0)
+        first, warm = first_and_warm(cfg, best_of=3)
         controller = cfg.conditions[0].controller
         rows.append({"condition": name, "controller": controller, "episodes": episodes,
                      "chunk_size": cfg.mc.chunk_size, "first_call_s": first, "warm_s": warm,
@@ -186,8 +189,7 @@ def time_conditions(names, episodes: int = 5000, skip_unfit: bool = False) -> li
         label = name if chunk is None else f"{name} @ chunk {chunk}"
         print(f"  {label:>20} ({controller}): first call {first:6.2f} s, warm {warm:6.3f} s, "
               f"{episodes / warm:10,.0f} episodes/s", flush=True)
-    ref = next((r for r in rows if r["condition"] == "coupled" and r["chunk_size"] == _cfg(episodes).mc.chunk_size),
-               None)
+    ref = next((r for r in rows if r["condition"] == "coupled" and r["chunk_size"] == default_chunk), None)
     if ref is not None:
         for r in rows:
             r["throughput_vs_coupled"] = r["episodes_per_s"] / ref["episodes_per_s"]

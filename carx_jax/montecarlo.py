@@ -16,7 +16,6 @@ import logging
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from carx_jax import io
@@ -93,9 +92,8 @@ def run_in_session(cfgs: list[ExperimentConfig], run_dirs: list, *, vectorize: b
         prog = compile_plan(plan, acc)
         counts = {min(size, cfg.episodes - k * size) for k in range(first, n_chunks)}
         fixed = program.resident_inputs(prog, plan.plant_params, [g.params for g in plan.groups], plan.goal,
-                                        plan.tol, counts)
+                                        plan.tol, counts, cfg.seed)
         io.check_stop()  # a signal during the compilation: stop before the first chunk
-        seed = jax.device_put(jnp.uint32(cfg.seed), prog.noise.input_shardings[0][0])
 
     def launch(index: int, accs):
         """Start chunk ``index`` (JAX dispatches asynchronously: it runs while we store the previous one)."""
@@ -103,7 +101,7 @@ def run_in_session(cfgs: list[ExperimentConfig], run_dirs: list, *, vectorize: b
         ids = np.arange(lo, lo + plan.batch)
         n_real = min(size, cfg.episodes - lo)
         ids[n_real:] = lo + n_real - 1  # pad with the last episode
-        noise = prog.noise(seed, jax.device_put(ids.astype(np.uint32), fixed.ids))
+        noise = prog.noise(fixed.seed, jax.device_put(ids.astype(np.uint32), fixed.ids_sharding))
         outs = [run(fixed.plant_params, fixed.constants, cp, fixed.goal, noise, fixed.settle_tol, fixed.n_real[n_real])
                 for run, cp in zip(prog.runs, fixed.group_params)]
         return [(o, fold(a, o.records, o.valid)) for o, fold, a in zip(outs, prog.folds, accs)]

@@ -92,7 +92,8 @@ def make_plan(cfgs: list[ExperimentConfig], vectorize: bool) -> Plan:
         return jax.tree.map(lambda *xs: jnp.stack(xs), *values) if vectorize else values[0]
 
     plant_params = stack([plants.build(c.plant, dtype).params for c in cfgs]) if vectorize else plant.params
-    # on the device once, not copied from host arrays at every chunk's dispatch
+    # device arrays (the run then places them with the compiled programs' shardings once:
+    # program.resident_inputs)
     groups = [g._replace(params=jax.tree.map(jnp.asarray, g.params)) for g in groups]
     plant_params = jax.tree.map(jnp.asarray, plant_params)
     goal = stack([Goal(jnp.asarray(c.agent.goal_mean, dtype), jnp.asarray(c.agent.goal_var, dtype)) for c in cfgs])

@@ -183,12 +183,13 @@ class Resident(NamedTuple):
     goal: Any
     settle_tol: Any
     n_real: dict  # episodes in a chunk -> that count as a placed int32 scalar
-    ids: Any  # the sharding the noise program takes the episode ids in
+    seed: Any  # the run's seed, for the noise program
+    ids_sharding: Any  # how the noise program takes the episode ids (they change every chunk)
 
 
-def resident_inputs(prog: Programs, plant_params, group_params: list, goal, settle_tol, counts) -> Resident:
+def resident_inputs(prog: Programs, plant_params, group_params: list, goal, settle_tol, counts, seed) -> Resident:
     """Place the inputs that every chunk passes unchanged (the plant's params, its constants, each
-    group's params, the goal, the settling tolerance, and the real-episode counts the chunks use)
+    group's params, the goal, the settling tolerance, the real-episode counts the chunks use, the seed)
     on the devices, with the shardings the compiled runs take them in, once per run.
 
     A compiled program given a host array, or an array on one device when it runs on several,
@@ -204,8 +205,9 @@ def resident_inputs(prog: Programs, plant_params, group_params: list, goal, sett
 
     params = tuple(put(cp, run.input_shardings[0][2]) for cp, run in zip(group_params, prog.runs))
     n_real = {int(n): jax.device_put(jnp.int32(n), shardings[6]) for n in counts}
+    noise_in = prog.noise.input_shardings[0]
     return Resident(put(plant_params, shardings[0]), constants, params, put(goal, shardings[3]),
-                    put(settle_tol, shardings[5]), n_real, prog.noise.input_shardings[0][1])
+                    put(settle_tol, shardings[5]), n_real, jax.device_put(jnp.uint32(seed), noise_in[0]), noise_in[1])
 
 
 def clear_compiled() -> None:
