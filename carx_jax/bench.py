@@ -42,10 +42,10 @@ from carx_jax.engine.program import clear_compiled
 def _cfg(episodes: int, steps: int = 90, dtype: str = "float64", chunk: int | None = None) -> ExperimentConfig:
     """The paper experiment with the default chunk size (as ``carx-jax`` runs it), no figures."""
     base = ExperimentConfig(episodes=episodes, steps=steps, dtype=dtype)
-    chunk = base.mc.chunk_size if chunk is None else chunk
+    chunk = base.mc.chunk_size if chunk is None else min(chunk, episodes)
     return dataclasses.replace(
         base,
-        mc=dataclasses.replace(base.mc, chunk_size=min(chunk, episodes), progress="off", keep_trajectories=0),
+        mc=dataclasses.replace(base.mc, chunk_size=chunk, progress="off", keep_trajectories=0),
         output=dataclasses.replace(base.output, figures=False),
     )
 
@@ -169,7 +169,7 @@ def time_conditions(names, episodes: int = 5000, skip_unfit: bool = False) -> li
     """
     from carx_jax.checks import ConfigError
 
-    default_chunk = _cfg(episodes).mc.chunk_size
+    default_chunk = _cfg(episodes).mc.chunk_size  # auto: each condition's own (controllers.chunk_size)
     rows = []
     for entry in names:
         name, chunk = _condition_entry(entry)
@@ -184,17 +184,17 @@ def time_conditions(names, episodes: int = 5000, skip_unfit: bool = False) -> li
         first, warm = first_and_warm(cfg, best_of=3)
         controller = cfg.conditions[0].controller
         rows.append({"condition": name, "controller": controller, "episodes": episodes,
-                     "chunk_size": cfg.mc.chunk_size, "first_call_s": first, "warm_s": warm,
-                     "episodes_per_s": episodes / warm})
+                     "chunk_setting": cfg.mc.chunk_size, "chunk_size": min(cfg.chunk_episodes, episodes),
+                     "first_call_s": first, "warm_s": warm, "episodes_per_s": episodes / warm})
         label = name if chunk is None else f"{name} @ chunk {chunk}"
-        print(f"  {label:>20} ({controller}): first call {first:6.2f} s, warm {warm:6.3f} s, "
-              f"{episodes / warm:10,.0f} episodes/s", flush=True)
-    ref = next((r for r in rows if r["condition"] == "coupled" and r["chunk_size"] == default_chunk), None)
+        print(f"  {label:>20} ({controller}, chunks of {rows[-1]['chunk_size']}): first call {first:6.2f} s, "
+              f"warm {warm:6.3f} s, {episodes / warm:10,.0f} episodes/s", flush=True)
+    ref = next((r for r in rows if r["condition"] == "coupled" and r["chunk_setting"] == default_chunk), None)
     if ref is not None:
         for r in rows:
             r["throughput_vs_coupled"] = r["episodes_per_s"] / ref["episodes_per_s"]
         print("  episodes/s against coupled (the paper agent): " + ", ".join(
-            f"{r['condition']}{'' if r['chunk_size'] == ref['chunk_size'] else ' @ ' + str(r['chunk_size'])} "
+            f"{r['condition']}{'' if r['chunk_setting'] == default_chunk else ' @ ' + str(r['chunk_size'])} "
             f"{r['throughput_vs_coupled']:.1f}x" for r in rows), flush=True)
     return rows
 

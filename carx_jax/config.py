@@ -42,7 +42,7 @@ PROGRESS = ("auto", "bar", "log", "off")
 class MCConfig:
     """How the episodes are run: chunks, memory, progress, sweeps, devices."""
 
-    chunk_size: int = 1000
+    chunk_size: int | str = "auto"
     keep_trajectories: int = 16
     progress: str = "auto"
     log_every_s: float = 10.0
@@ -51,7 +51,11 @@ class MCConfig:
     compile_cache: str = "auto"
 
     def __post_init__(self):
-        checks.int_at_least("mc.chunk_size", self.chunk_size, 1)
+        if isinstance(self.chunk_size, str):
+            if self.chunk_size != "auto":
+                raise ConfigError("mc.chunk_size", self.chunk_size, "must be auto or an integer >= 1")
+        else:
+            checks.int_at_least("mc.chunk_size", self.chunk_size, 1)
         if not self.compile_cache.strip():
             raise ConfigError("mc.compile_cache", self.compile_cache, "must be auto, off, or a folder path")
         checks.int_at_least("mc.keep_trajectories", self.keep_trajectories, 0)
@@ -142,6 +146,16 @@ class ExperimentConfig:
         return tuple(c.name for c in self.conditions)
 
     @property
+    def chunk_episodes(self) -> int:
+        """Episodes per chunk: ``mc.chunk_size``, or with ``auto`` the smallest chunk size the conditions'
+        controllers declare (:func:`carx_jax.controllers.chunk_size`). A run of fewer episodes runs
+        them in one chunk."""
+        size = self.mc.chunk_size
+        if size == "auto":
+            size = min(controllers.chunk_size(c.controller) for c in self.conditions)
+        return size
+
+    @property
     def reference(self) -> str:
         return self.stats.reference if self.stats.reference is not None else self.conditions[0].name
 
@@ -194,7 +208,15 @@ def _convert(name: str, tp: Any, value: Any) -> Any:
     origin = typing.get_origin(tp)
     if origin is typing.Union or origin is types.UnionType:
         args = [a for a in typing.get_args(tp) if a is not type(None)]
-        return None if value is None else _convert(name, args[0], value)
+        if value is None:
+            return None
+        reasons = []
+        for arg in args:  # the first type the value converts to (int before str: 5000 stays a number)
+            try:
+                return _convert(name, arg, value)
+            except ConfigError as err:
+                reasons.append(err.allowed.removeprefix("must be "))
+        raise ConfigError(name, value, "must be " + " or ".join(reasons))
     if origin is tuple:
         (item_tp, _) = typing.get_args(tp)
         if isinstance(value, (str, bytes)) or not isinstance(value, Sequence):

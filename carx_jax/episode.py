@@ -311,12 +311,12 @@ def _trajectory(fields: dict[str, np.ndarray]) -> Trajectory:
 def simulate(cfg) -> Trajectory:
     """All ``cfg.episodes`` episodes of the paper's agents (``cfg.agent``), noise drawn from ``cfg.seed``.
 
-    The episodes run in chunks of ``cfg.mc.chunk_size`` through one compiled shape
+    The episodes run in chunks of ``cfg.chunk_episodes`` through one compiled shape
     (the last chunk padded); the result is the same, to the bit, for any chunk size.
     Every trajectory is returned: for large runs use :func:`carx_jax.montecarlo.run`,
     which keeps per-episode summaries and only a few trajectories.
     """
-    size = min(cfg.mc.chunk_size, cfg.episodes)
+    size = min(_paper_agent(cfg).chunk_episodes, cfg.episodes)
     parts = []
     for lo in range(0, cfg.episodes, size):
         ids = np.minimum(np.arange(lo, lo + size), cfg.episodes - 1)  # the last chunk repeats its last id

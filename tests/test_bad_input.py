@@ -47,6 +47,8 @@ BAD = [
     (["steps=0"], "steps", "0", "must be an integer >= 1"),
     (["episodes=-5"], "episodes", "-5", "must be an integer >= 1"),
     (["mc.chunk_size=0"], "mc.chunk_size", "0", "must be an integer >= 1"),
+    (["mc.chunk_size=big"], "mc.chunk_size", "'big'", "must be auto or an integer >= 1"),
+    (["mc.chunk_size=2.5"], "mc.chunk_size", "2.5", "must be an integer or a string"),
     (["mc.keep_trajectories=-1"], "mc.keep_trajectories", "-1", "must be an integer >= 0"),
     (["seed=-1"], "seed", "-1", "must be an integer >= 0 and <= 4294967295"),
     (["seed=4294967296"], "seed", "4294967296", "must be an integer >= 0 and <= 4294967295"),

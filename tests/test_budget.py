@@ -58,6 +58,35 @@ def test_a_chunk_that_cannot_fit_is_refused_with_the_estimate_and_the_largest_th
                           available=(1e5, 1e9, "a tiny device"), n_devices=2)
 
 
+def test_auto_chunk_is_the_smallest_that_the_conditions_controllers_declare():
+    """``mc.chunk_size: auto`` (the default): each controller's own chunk size (cheap ones run faster in
+    bigger chunks), the smallest over the run's conditions; an explicit size is taken as it is."""
+    from carx_jax import controllers, load_config
+    from carx_jax.engine import runfolder
+
+    assert CFG.mc.chunk_size == "auto"
+    assert controllers.chunk_size("arx_efe") == controllers.DEFAULT_CHUNK == 1000
+    assert controllers.chunk_size("lqg") == controllers.chunk_size("pid") == 5000
+    big = dataclasses.replace(CFG, episodes=12_000)
+    for conditions, size in ((["coupled", "uncoupled"], 1000), (["lqg"], 5000), (["lqg", "zero"], 5000),
+                             (["lqg", "coupled"], 1000), (["mpc"], 1000)):
+        cfg = dataclasses.replace(load_config([f"conditions=[{','.join(conditions)}]"]), episodes=12_000, steps=30)
+        assert cfg.chunk_episodes == size, conditions
+        plan = engine_plan.make_plan([cfg], vectorize=False)
+        assert (plan.size, plan.n_chunks) == (size, -(-12_000 // size)), conditions
+    assert with_mc(big, chunk_size=300).chunk_episodes == 300
+    # a run folder records the size auto chose: chunks of 1000 resume under auto choosing 1000, and no other
+    lqg = dataclasses.replace(load_config(["conditions=[lqg]"]), episodes=12_000)
+    assert runfolder.fingerprint(big) == runfolder.fingerprint(with_mc(big, chunk_size=1000))
+    assert runfolder.fingerprint(lqg)["mc"]["chunk_size"] == 5000
+    assert runfolder.execution_config(lqg)["mc"] == {**runfolder.execution_config(lqg)["mc"], "chunk_size": 5000,
+                                                    "chunk_size_setting": "auto"}
+    assert "chunk_size_setting" not in runfolder.execution_config(with_mc(lqg, chunk_size=700))["mc"]
+    with pytest.raises(ValueError, match=r"register\('x'\): chunk_size must be an integer >= 1 or None, not 0"):
+        controllers.register("x", object, lambda s, c: None, chunk_size=0)
+    assert "x" not in controllers.REGISTRY
+
+
 def _cli(tmp_path, *args):
     env = {**os.environ, "JAX_LOG_COMPILES": "1"}
     return subprocess.run([sys.executable, "-m", "carx_jax.cli", f"hydra.run.dir={tmp_path / 'run'}",

@@ -72,6 +72,12 @@ class Entry(NamedTuple):
     settings: type  # frozen dataclass of the controller's settings (schema, defaults, checks)
     factory: Callable[[Any, Context], Controller]
     section: str | None  # a top-level config section holding the base settings (``agent`` for arx_efe)
+    chunk_size: int | None = None  # episodes per chunk it runs fastest in (``mc.chunk_size: auto``)
+
+
+#: Episodes per chunk under ``mc.chunk_size: auto`` for a controller that declares none (the paper
+#: agent's best on a 2-core CPU: docs/benchmark.md).
+DEFAULT_CHUNK = 1000
 
 
 REGISTRY: dict[str, Entry] = {}
@@ -81,9 +87,18 @@ BUILTIN = ("carx_jax.controllers.arx_efe", "carx_jax.controllers.zero", "carx_ja
 
 
 def register(name: str, settings: type, factory: Callable[[Any, Context], Controller],
-             section: str | None = None) -> None:
-    """Make a controller available to condition presets as ``controller: <name>``."""
-    REGISTRY[name] = Entry(settings, factory, section)
+             section: str | None = None, chunk_size: int | None = None) -> None:
+    """Make a controller available to condition presets as ``controller: <name>``.
+
+    ``chunk_size``: the episodes per chunk this controller runs fastest in, which a run takes
+    when ``mc.chunk_size`` is ``auto`` (the smallest over its conditions); None for
+    :data:`DEFAULT_CHUNK`. A controller whose step is cheap runs faster in bigger chunks (the
+    fixed cost of each kernel of the time loop is shared by more episodes); an expensive one
+    gains nothing and needs more memory. The chunk size never changes a result.
+    """
+    if chunk_size is not None and (isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1):
+        raise ValueError(f"register({name!r}): chunk_size must be an integer >= 1 or None, not {chunk_size!r}")
+    REGISTRY[name] = Entry(settings, factory, section, chunk_size)
 
 
 def _load_builtins() -> None:
@@ -114,6 +129,11 @@ def entry(name: str, where: str = "controller") -> Entry:
     return REGISTRY[name]
 
 
+def chunk_size(name: str) -> int:
+    """The episodes per chunk controller ``name`` runs in under ``mc.chunk_size: auto``."""
+    return entry(name).chunk_size or DEFAULT_CHUNK
+
+
 def build(name: str, settings: Any, context: Context) -> Controller:
     return entry(name).factory(settings, context)
 
@@ -122,4 +142,5 @@ class NoInfo(NamedTuple):
     """The ``info`` of a controller with no diagnostics of its own."""
 
 
-__all__ = ["BUILTIN", "Context", "Controller", "Entry", "NoInfo", "REGISTRY", "build", "entry", "names", "register"]
+__all__ = ["BUILTIN", "Context", "Controller", "DEFAULT_CHUNK", "Entry", "NoInfo", "REGISTRY", "build", "chunk_size",
+           "entry", "names", "register"]

@@ -126,6 +126,8 @@ def build(settings: LQGConfig, ctx: controllers.Context) -> controllers.Controll
                                   info={f: field for f in Info._fields})
 
 
-controllers.register(NAME, LQGConfig, build, section="lqg")
+# chunk_size: 2 x 20 000 episodes on a 2-core CPU ran 4.1x the paper agent at 1 000 episodes per chunk and
+# 4.7-5.2x at 5 000 (docs/benchmark.md, "Chunk size against controller")
+controllers.register(NAME, LQGConfig, build, section="lqg", chunk_size=5000)
 
 __all__ = ["NAME", "Info", "LQGConfig", "Params", "State", "UnreachableGoal", "build", "init", "step"]

@@ -84,8 +84,8 @@ def make_plan(cfgs: list[ExperimentConfig], vectorize: bool) -> Plan:
     groups = make_groups(cfgs if vectorize else [cfg])
     n_dev = local_devices(cfg.mc.shard)
     jobs = len(cfgs) if vectorize else 0
-    size, batch = budget.chunk_sizes(cfg.mc.chunk_size, cfg.episodes, n_dev)
-    budget.check_fits(batch, jobs, cfg.signals, groups, cfg.steps, cfg.dtype, cfg.mc.chunk_size, n_devices=n_dev)
+    size, batch = budget.chunk_sizes(cfg.chunk_episodes, cfg.episodes, n_dev)
+    budget.check_fits(batch, jobs, cfg.signals, groups, cfg.steps, cfg.dtype, chunk_label(cfg), n_devices=n_dev)
     plant = plants.build(cfg.plant, dtype)
 
     def stack(values):
@@ -126,9 +126,15 @@ def vectorizable(cfgs: list[ExperimentConfig]) -> None:
 def check_chunk(cfg: ExperimentConfig) -> None:
     """ValueError when a chunk of ``cfg`` cannot fit in the free memory (nothing is compiled)."""
     n_dev = local_devices(cfg.mc.shard)
-    _, batch = budget.chunk_sizes(cfg.mc.chunk_size, cfg.episodes, n_dev)
-    budget.check_fits(batch, 0, cfg.signals, make_groups([cfg]), cfg.steps, cfg.dtype, cfg.mc.chunk_size,
+    _, batch = budget.chunk_sizes(cfg.chunk_episodes, cfg.episodes, n_dev)
+    budget.check_fits(batch, 0, cfg.signals, make_groups([cfg]), cfg.steps, cfg.dtype, chunk_label(cfg),
                       n_devices=n_dev)
+
+
+def chunk_label(cfg: ExperimentConfig) -> str:
+    """``mc.chunk_size`` as a message shows it: the number, or ``auto (N)`` with the size it chose."""
+    size = cfg.mc.chunk_size
+    return f"auto ({cfg.chunk_episodes})" if size == "auto" else str(size)
 
 
 def device_acc(plan: Plan, per_job: list[list[dict]]) -> list[dict]:
@@ -143,4 +149,4 @@ def compile_plan(plan: Plan, acc: list[dict]) -> program.Programs:
                                     plan.devices, plan.batch, (plan.plant_params, plan.goal, plan.tol, acc))
 
 
-__all__ = ["Plan", "check_chunk", "compile_plan", "device_acc", "make_plan", "vectorizable"]
+__all__ = ["Plan", "check_chunk", "chunk_label", "compile_plan", "device_acc", "make_plan", "vectorizable"]

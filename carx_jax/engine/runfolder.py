@@ -56,7 +56,11 @@ def fingerprint(cfg: ExperimentConfig) -> dict[str, Any]:
     engine version that computed them (chunks of another version are not mixed in)."""
     import carx_jax
 
-    return {**_without(cfg, _NOT_IN_FINGERPRINT), "engine_version": carx_jax.__version__}
+    data = _without(cfg, _NOT_IN_FINGERPRINT)
+    # the chunk files hold chunks of this many episodes: ``auto`` is recorded as the size it chose, so
+    # that a folder of explicit 1000-episode chunks resumes under ``auto`` choosing 1000, and none other
+    data["mc"]["chunk_size"] = cfg.chunk_episodes
+    return {**data, "engine_version": carx_jax.__version__}
 
 
 def result_config(cfg: ExperimentConfig) -> dict[str, Any]:
@@ -78,6 +82,9 @@ def execution_config(cfg: ExperimentConfig) -> dict[str, Any]:
             out.setdefault(key[0], {})[key[1]] = full[key[0]][key[1]]
         else:
             out[key] = full[key]
+    out["mc"]["chunk_size"] = cfg.chunk_episodes  # the episodes per chunk the run used
+    if cfg.mc.chunk_size == "auto":
+        out["mc"]["chunk_size_setting"] = "auto"
     return out
 
 
