@@ -61,10 +61,11 @@ def layout_keys(cfg: ExperimentConfig) -> list[tuple]:
     return [(name, c.name, c.layout, c.summary_fields, c.uses_key) for name, c in build_controllers(cfg).items()]
 
 
-def make_groups(cfgs: list[ExperimentConfig]) -> list[Group]:
+def make_groups(cfgs: list[ExperimentConfig], built: list[dict] | None = None) -> list[Group]:
     """The program groups of a run (``cfgs``: one config, or the jobs of a vectorised sweep,
-    which share conditions and layouts; then the params get a leading jobs axis)."""
-    built = [build_controllers(cfg) for cfg in cfgs]
+    which share conditions and layouts; then the params get a leading jobs axis). ``built``:
+    each config's :func:`build_controllers`, when the caller has them already."""
+    built = [build_controllers(cfg) for cfg in cfgs] if built is None else built
     order: dict[Any, list[str]] = {}
     for name, ctrl in built[0].items():
         order.setdefault((ctrl.name, ctrl.layout), []).append(name)

@@ -16,10 +16,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from carx_jax import plants
-from carx_jax.config import ExperimentConfig, check
+from carx_jax.config import ExperimentConfig
 from carx_jax.engine import budget, program
 from carx_jax.engine import tally as tl
-from carx_jax.engine.groups import Group, layout_keys, make_groups
+from carx_jax.engine.groups import Group, build_controllers, layout_keys, make_groups
 from carx_jax.engine.process import local_devices
 from carx_jax.episode import Goal
 
@@ -75,13 +75,12 @@ class Plan(NamedTuple):
 
 def make_plan(cfgs: list[ExperimentConfig], vectorize: bool) -> Plan:
     """Everything about a run that is decided before compiling (see the module docstring)."""
-    for c in cfgs:
-        check(c)
+    built = [build_controllers(c) for c in cfgs]  # config.check: every controller built for its plant
     if vectorize:
         vectorizable(cfgs)
     cfg = cfgs[0]
     dtype = jnp.dtype(cfg.dtype)
-    groups = make_groups(cfgs if vectorize else [cfg])
+    groups = make_groups(cfgs if vectorize else [cfg], built if vectorize else built[:1])
     n_dev = local_devices(cfg.mc.shard)
     jobs = len(cfgs) if vectorize else 0
     size, batch = budget.chunk_sizes(cfg.chunk_episodes, cfg.episodes, n_dev)

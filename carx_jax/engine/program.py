@@ -198,16 +198,30 @@ def resident_inputs(prog: Programs, plant_params, group_params: list, goal, sett
     same, so are the results."""
     constants = prog.prepare(plant_params)
     shardings = prog.runs[0].input_shardings[0]
-
-    def put(tree, spec):
-        return jax.tree.map(lambda a, s: a if s is None else jax.device_put(a, s), tree, spec,
-                            is_leaf=lambda x: x is None)
-
-    params = tuple(put(cp, run.input_shardings[0][2]) for cp, run in zip(group_params, prog.runs))
-    n_real = {int(n): jax.device_put(jnp.int32(n), shardings[6]) for n in counts}
     noise_in = prog.noise.input_shardings[0]
-    return Resident(put(plant_params, shardings[0]), constants, params, put(goal, shardings[3]),
-                    put(settle_tol, shardings[5]), n_real, jax.device_put(jnp.uint32(seed), noise_in[0]), noise_in[1])
+    counts = sorted(int(n) for n in counts)
+    trees = [plant_params, goal, settle_tol, [np.int32(n) for n in counts], np.uint32(seed), *group_params]
+    specs = [shardings[0], shardings[3], shardings[5], [shardings[6]] * len(counts), noise_in[0],
+             *(run.input_shardings[0][2] for run in prog.runs)]
+    values, targets = [], []
+
+    def mark(a, s):  # every leaf to place, in one device_put (one call instead of one per array)
+        if s is None:
+            return a
+        values.append(a)
+        targets.append(s)
+        return _Slot(len(values) - 1)
+
+    marked = [jax.tree.map(mark, t, sp, is_leaf=lambda x: x is None) for t, sp in zip(trees, specs)]
+    placed = jax.device_put(values, targets)
+    pp, gl, tol, n_real, sd, *params = [
+        jax.tree.map(lambda x: placed[x.index] if isinstance(x, _Slot) else x, t, is_leaf=lambda x: isinstance(x, _Slot))
+        for t in marked]
+    return Resident(pp, constants, tuple(params), gl, tol, dict(zip(counts, n_real)), sd, noise_in[1])
+
+
+class _Slot(NamedTuple):
+    index: int
 
 
 def clear_compiled() -> None:
