@@ -49,7 +49,7 @@ def per_episode_bytes(sig, groups, steps: int, dtype: str) -> tuple[int, int]:
         record_bytes = record * item + _nbytes(g.info)
         summed = 2 * sig.n_outputs + sig.n_inputs + sum(int(np.prod(g.info[f].shape)) for f in ctrl.summary_fields)
         lane = (steps * record_bytes  # the scan's stacked records
-                + 2 * steps * summed * 8  # the masked per-step fields and their squares (float64)
+                + steps * summed * 8  # the per-step fields (float64; the fold squares them)
                 + 3 * _nbytes(state) + (steps + 1) * sig.n_outputs * item)  # carried state, the lanes' noise
         device += g.size * lane
         host += g.size * (16 * sig.n_outputs + 8 * sig.n_inputs) * 8  # summaries and tallies

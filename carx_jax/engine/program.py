@@ -7,8 +7,7 @@
 * ``runs[g](plant params, constants, controller params, goal, noise, settle_tol,
   n_real) -> ChunkOutput``: every condition of group g on every episode, side by
   side (lane e * C + c), one scan over time that also keeps each episode's
-  :class:`~carx_jax.engine.tally.Tally` and records each step's per-step fields
-  and their squares;
+  :class:`~carx_jax.engine.tally.Tally` and records each step's per-step fields;
 * ``folds[g](acc, records, valid) -> acc``: those records added to the run's
   per-step sums in episode order, on the device
   (:func:`~carx_jax.engine.tally.fold_steps`).
@@ -46,7 +45,7 @@ class ChunkOutput(NamedTuple):
     tally: tl.Tally  # (lanes, ...)
     final_z: Any  # (lanes, outputs) true outputs after the last step
     final_u: Any  # (lanes, inputs) the last controls
-    records: Any  # (steps, lanes, K): each step's per-step fields and their squares (for the fold)
+    records: Any  # (steps, lanes, W): each step's per-step fields (for the fold, which squares them too)
     valid: Any  # (lanes,) bool: a real episode that stayed finite
     kept: Step  # (steps, keep lanes, ...): the first lanes' trajectories (the episodes a chunk may keep)
 

@@ -68,8 +68,8 @@ FOLD_BLOCK = 20
 
 
 def record_widths(fields: dict[str, int]) -> list[tuple[str, int, int]]:
-    """Where each per-step field sits in a record: (name, start of its values, width); its squares
-    follow all the values, at the same offsets plus ``sum(widths)``."""
+    """Where each per-step field sits in a record, and in the sums: (name, start of its values, width);
+    in the sums its squares' sums follow all the values' sums, at the same offsets plus ``sum(widths)``."""
     out, lo = [], 0
     for name, w in fields.items():
         out.append((name, lo, w))
@@ -78,27 +78,26 @@ def record_widths(fields: dict[str, int]) -> list[tuple[str, int, int]]:
 
 
 def record(step: Step, fields: dict) -> Array:
-    """One step's per-step fields and their squares, float64, side by side: (lanes, 2 * sum(widths)).
-
-    Formed in the time scan beside each step: a multiply fused into a running addition
-    would round once, as a fused multiply-add, where the sequential sum of squares
-    rounds twice; formed here, the square is stored and only ever added afterwards."""
-    values = [f(step).astype(jnp.float64) for f in fields.values()]
-    return jnp.concatenate(values + [jnp.square(v) for v in values], axis=-1)
+    """One step's per-step fields side by side, float64: (lanes, sum(widths)). Their squares are
+    formed where they are added (:func:`_fold_local`), so the records are half the size."""
+    return jnp.concatenate([f(step).astype(jnp.float64) for f in fields.values()], axis=-1)
 
 
 def _fold_local(total: Array, buf: Array, valid: Array, n_cond: int, block: int) -> Array:
-    """``total`` (steps, C, K) plus the lanes of ``buf`` (steps, lanes, K), episode after episode."""
+    """``total`` (steps, C, 2 W) plus the lanes of ``buf`` (steps, lanes, W) and their squares, episode
+    after episode."""
     steps, lanes, k = buf.shape
     episodes = lanes // n_cond
 
     def add(first, count: int, t: Array) -> Array:
         lo = first * n_cond
         v = jax.lax.dynamic_slice(valid, (lo,), (count * n_cond,))
-        part = jax.lax.dynamic_slice(buf, (0, lo, 0), (steps, count * n_cond, k))
+        part = jnp.where(v[None, :, None], jax.lax.dynamic_slice(buf, (0, lo, 0), (steps, count * n_cond, k)), 0.0)
+        # the squares, rounded on their own: a multiply fused into the running addition would round once,
+        # as a fused multiply-add (XLA's CPU backend forms them), where the sum of squares rounds twice
+        both = jnp.concatenate([part, jax.lax.optimization_barrier(part * part)], axis=-1)
         for b in range(count):
-            sl = slice(b * n_cond, (b + 1) * n_cond)
-            t = t + jnp.where(v[None, sl, None], part[:, sl], 0.0)
+            t = t + both[:, b * n_cond:(b + 1) * n_cond]
         return t
 
     whole, rest = divmod(episodes, block)
@@ -113,8 +112,9 @@ def fold_steps(total: Array, buf: Array, valid: Array, n_cond: int, block: int =
     """Add a chunk's per-step records to the run's per-step sums, episode after episode, on the device.
 
     Args:
-      total: (steps, conditions, K) float64: the sums and sums of squares so far (:func:`record`).
-      buf: (steps, lanes, K): the chunk's records; lane e * C + c is episode e under condition c.
+      total: (steps, conditions, 2 W) float64: the sums and sums of squares so far (W = the record's
+        width, :func:`record`).
+      buf: (steps, lanes, W): the chunk's records; lane e * C + c is episode e under condition c.
       valid: (lanes,) bool: the lane is a real (not padding) episode that stayed finite.
       n_cond: C, the conditions of the group.
       mesh: the device mesh when the lanes are sharded over devices (axis ``episodes``).
@@ -143,7 +143,8 @@ def fold_steps(total: Array, buf: Array, valid: Array, n_cond: int, block: int =
 
 
 def acc_start(n_cond: int, steps: int, widths: dict[str, int]) -> np.ndarray:
-    """Empty per-step sums: (steps, conditions, K) zeros, float64 (the layout of :func:`record`)."""
+    """Empty per-step sums: (steps, conditions, 2 W) zeros, float64 (the sums of :func:`record`'s W
+    values, then of their squares)."""
     return np.zeros((steps, n_cond, 2 * sum(widths.values())))
 
 
