@@ -117,8 +117,8 @@ def test_summaries_and_step_sums_are_sequential_sums_to_the_bit():
 
 
 def test_chunk_noise_program_draws_episode_noise_to_the_bit():
-    """The chunk's noise program (compiled on its own, at -O1 on a CPU) gives the same
-    draws as ``episode.episode_noise``, time-major."""
+    """The chunk's noise program (compiled on its own) gives the same draws as
+    ``episode.episode_noise``, time-major."""
     plan = engine_plan.make_plan([with_mc(BASE, shard=False)], vectorize=False)
     prog = engine_plan.compile_plan(plan, engine_plan.device_acc(plan, [[plan.empty_acc(g) for g in plan.groups]]))
     ids = np.arange(100, 116)

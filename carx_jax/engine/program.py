@@ -140,10 +140,12 @@ def compile_programs(plant: plants.Plant, groups: list[Group], steps: int, dtype
     ``inputs`` = (plant params, goal, settle_tol, [accumulator per group]) as the run will
     pass them. ``prepare`` and ``noise`` compile in a background thread while the runs are
     traced (tracing is Python on one core, XLA compiles on all of them), and each run
-    compiles as soon as it is traced. On the CPU the noise compiles at XLA's optimisation
-    level 1: half the compile time, the same bits (tested against
-    :func:`carx_jax.episode.episode_noise`). The last few compiled programs are kept, so a
-    process that alternates between configs does not recompile.
+    compiles as soon as it is traced. The noise compiles at XLA's default optimisation level:
+    0.3 s more than at level 1 (hidden behind the paper agent's scan, which compiles at the
+    same time, but not behind a cheap controller's), and 20% faster at every chunk (measured
+    2026-12-18: `lqg`, 20 000 episodes, 0.205-0.208 s against 0.212-0.227 s); the bits are the
+    same at every level (tested against :func:`carx_jax.episode.episode_noise`). The last few
+    compiled programs are kept, so a process that alternates between configs does not recompile.
     """
     pp, goal, tol, accs = inputs
     shapes = tuple((np.shape(a), str(jnp.asarray(a).dtype)) for a in jax.tree.leaves((pp, goal, tol, accs,
@@ -158,8 +160,7 @@ def compile_programs(plant: plants.Plant, groups: list[Group], steps: int, dtype
             prepare_low = prog.prepare.lower(pp)
             prepare = pool.submit(prepare_low.compile)
             noise_low = prog.noise.lower(seed, ids)
-            quick = {"xla_backend_optimization_level": 1} if jax.default_backend() == "cpu" else None
-            noise = pool.submit(noise_low.compile, quick)
+            noise = pool.submit(noise_low.compile)
             runs, folds = [], []
             for g, run, fold, acc in zip(groups, prog.runs, prog.folds, accs):
                 low = run.lower(pp, prepare_low.out_info, g.params, goal, noise_low.out_info, tol, n_real)
