@@ -160,12 +160,20 @@ def _summary_means(results) -> dict[str, float]:
     return out
 
 
-def time_conditions(names, episodes: int = 5000, skip_unfit: bool = False) -> list[dict]:
+#: Episodes per planning preset (horizon > 1) when ``--conditions all`` surveys every preset: at 20 000
+#: a horizon-3 Newton preset takes about 5 minutes a call (docs/planning.md has their speed against H).
+SURVEY_PLAN_EPISODES = 1000
+
+
+def time_conditions(names, episodes: int = 5000, skip_unfit: bool = False,
+                    plan_episodes: int | None = None) -> list[dict]:
     """Each condition preset alone on the paper's plant: first call and warm episodes/s (``--conditions``;
     the best of three warm calls where one takes under 5 s).
 
     With ``skip_unfit`` a preset made for another plant (``pid_chain3``'s three gains) is skipped with a
-    line saying why; otherwise its ConfigError stops the benchmark before anything is timed.
+    line saying why; otherwise its ConfigError stops the benchmark before anything is timed. With
+    ``plan_episodes``, a preset that plans more than one step ahead runs at most that many episodes
+    (its row says how many).
     """
     from carx_jax.checks import ConfigError
 
@@ -173,22 +181,29 @@ def time_conditions(names, episodes: int = 5000, skip_unfit: bool = False) -> li
     rows = []
     for entry in names:
         name, chunk = _condition_entry(entry)
+        n = episodes
         try:
-            cfg = dataclasses.replace(_cfg(episodes, chunk=chunk), conditions=(name,))
+            cfg = dataclasses.replace(_cfg(n, chunk=chunk), conditions=(name,))
             controllers.build(cfg.condition(name).controller, cfg.settings(name), cfg.context(name))
         except ConfigError as err:
             if not skip_unfit:
                 raise
             print(f"  {name:>20}: skipped, it does not fit the paper's plant ({err})", flush=True)
             continue
+        horizon = getattr(cfg.settings(name), "horizon", 1)
+        if plan_episodes is not None and horizon > 1 and n > plan_episodes:
+            n = plan_episodes
+            cfg = dataclasses.replace(_cfg(n, chunk=chunk), conditions=(name,))
+            print(f"  {name:>20}: plans {horizon} steps ahead, timed on {n} episodes (name it in --conditions "
+                  "to time it on --condition-episodes)", flush=True)
         first, warm = first_and_warm(cfg, best_of=3)
         controller = cfg.conditions[0].controller
-        rows.append({"condition": name, "controller": controller, "episodes": episodes,
-                     "chunk_setting": cfg.mc.chunk_size, "chunk_size": min(cfg.chunk_episodes, episodes),
-                     "first_call_s": first, "warm_s": warm, "episodes_per_s": episodes / warm})
+        rows.append({"condition": name, "controller": controller, "episodes": n,
+                     "chunk_setting": cfg.mc.chunk_size, "chunk_size": min(cfg.chunk_episodes, n),
+                     "first_call_s": first, "warm_s": warm, "episodes_per_s": n / warm})
         label = name if chunk is None else f"{name} @ chunk {chunk}"
         print(f"  {label:>20} ({controller}, chunks of {rows[-1]['chunk_size']}): first call {first:6.2f} s, "
-              f"warm {warm:6.3f} s, {episodes / warm:10,.0f} episodes/s", flush=True)
+              f"warm {warm:6.3f} s, {n / warm:10,.0f} episodes/s", flush=True)
     ref = next((r for r in rows if r["condition"] == "coupled" and r["chunk_setting"] == default_chunk), None)
     if ref is not None:
         for r in rows:
@@ -352,8 +367,9 @@ def main(argv=None) -> int:
 
         names = preset_names() if args.conditions in ("all", "none") else [c.strip() for c in args.conditions.split(",")]
         print(f"carx-jax-bench --only-conditions on {jax.devices()[0]} ({os.cpu_count()} cores)", flush=True)
-        rows = time_conditions(names, 500 if args.quick else args.condition_episodes,
-                               skip_unfit=args.conditions in ("all", "none"))
+        survey = args.conditions in ("all", "none")
+        rows = time_conditions(names, 500 if args.quick else args.condition_episodes, skip_unfit=survey,
+                               plan_episodes=SURVEY_PLAN_EPISODES if survey else None)
         out = pathlib.Path(args.out)
         io.write_json(out / "conditions.json", json.loads(json.dumps(
             {"device": str(jax.devices()[0]), "cpu_count": os.cpu_count(), "jax": jax.__version__,
@@ -408,8 +424,9 @@ def main(argv=None) -> int:
         from carx_jax.conditions import preset_names
 
         names = preset_names() if args.conditions == "all" else [c.strip() for c in args.conditions.split(",")]
+        survey = args.conditions == "all"
         bench["conditions"] = time_conditions(names, 500 if args.quick else args.condition_episodes,
-                                              skip_unfit=args.conditions == "all")
+                                              skip_unfit=survey, plan_episodes=SURVEY_PLAN_EPISODES if survey else None)
     bench["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if args.memory_episodes:
         bench["memory_run"] = memory_run(args.memory_episodes)

@@ -15,3 +15,17 @@ def test_a_bad_chunk_in_a_condition_entry_is_named(entry):
     with pytest.raises(SystemExit) as err:
         bench._condition_entry(entry)
     assert repr(entry) in str(err.value) and "integer >= 1" in str(err.value)
+
+
+def test_a_survey_times_planning_presets_on_fewer_episodes(monkeypatch, capsys):
+    """``--conditions all`` caps the presets that plan ahead (minutes a call at 20 000 episodes); a
+    one-step preset, or one named on its own, runs the episodes asked for."""
+    timed = []
+    monkeypatch.setattr(bench, "first_and_warm", lambda cfg, best_of=1: timed.append(cfg.episodes) or (1.0, 0.5))
+    rows = bench.time_conditions(["coupled", "planning"], 20_000, plan_episodes=bench.SURVEY_PLAN_EPISODES)
+    assert timed == [20_000, 1000] and [r["episodes"] for r in rows] == [20_000, 1000]
+    assert rows[1]["episodes_per_s"] == 2000.0
+    assert "planning: plans 3 steps ahead, timed on 1000 episodes" in capsys.readouterr().out
+    timed.clear()
+    bench.time_conditions(["planning"], 20_000)
+    assert timed == [20_000]
