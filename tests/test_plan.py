@@ -130,7 +130,9 @@ def one_step_pair(spec):
     # the exact minimiser 0.92230 in the same basin, where J'' is about 30, and the minimum is interior
     # (the snap to a limit does not apply). It is adam's step budget, not the barrier's schedule: with
     # 1600 steps it reaches 7.5e-11; starting the barrier at 1e-4 instead of 1e-2 still leaves 1.4e-5;
-    # learning_rate 0.2 instead of 0.05 leaves 1.8e-5.
+    # learning_rate 0.2 instead of 0.05 leaves 1.8e-5. Other schedules (2026-12-18, all 500 states) did
+    # worse: the rate held for the first half, then decayed: 5.3e-5; a cosine decay to 1e-4: 1.4e-4; the
+    # barrier driven to its final weight over the first half: 3.5e-5.
     pytest.param("optax", "adam", "barrier", 500, marks=[SLOW, pytest.mark.xfail(
         strict=True, reason="adam with the log barrier: 1.5e-5 relative excess on 1 of 500 states, a "
                             "convergence shortfall in the right basin (open)")]),
