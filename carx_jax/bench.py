@@ -214,6 +214,11 @@ def time_conditions(names, episodes: int = 5000, skip_unfit: bool = False,
     return rows
 
 
+def _survey(every: bool) -> dict:
+    """``time_conditions``' options when ``--conditions all`` surveys every preset."""
+    return {"skip_unfit": every, "plan_episodes": SURVEY_PLAN_EPISODES if every else None}
+
+
 def _condition_entry(entry: str) -> tuple[str, int | None]:
     """``name`` or ``name@chunk`` (a condition timed with ``mc.chunk_size=chunk``)."""
     if "@" not in entry:
@@ -367,9 +372,8 @@ def main(argv=None) -> int:
 
         names = preset_names() if args.conditions in ("all", "none") else [c.strip() for c in args.conditions.split(",")]
         print(f"carx-jax-bench --only-conditions on {jax.devices()[0]} ({os.cpu_count()} cores)", flush=True)
-        survey = args.conditions in ("all", "none")
-        rows = time_conditions(names, 500 if args.quick else args.condition_episodes, skip_unfit=survey,
-                               plan_episodes=SURVEY_PLAN_EPISODES if survey else None)
+        rows = time_conditions(names, 500 if args.quick else args.condition_episodes,
+                               **_survey(args.conditions in ("all", "none")))
         out = pathlib.Path(args.out)
         io.write_json(out / "conditions.json", json.loads(json.dumps(
             {"device": str(jax.devices()[0]), "cpu_count": os.cpu_count(), "jax": jax.__version__,
@@ -424,9 +428,8 @@ def main(argv=None) -> int:
         from carx_jax.conditions import preset_names
 
         names = preset_names() if args.conditions == "all" else [c.strip() for c in args.conditions.split(",")]
-        survey = args.conditions == "all"
         bench["conditions"] = time_conditions(names, 500 if args.quick else args.condition_episodes,
-                                              skip_unfit=survey, plan_episodes=SURVEY_PLAN_EPISODES if survey else None)
+                                              **_survey(args.conditions == "all"))
     bench["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if args.memory_episodes:
         bench["memory_run"] = memory_run(args.memory_episodes)

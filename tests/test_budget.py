@@ -79,8 +79,8 @@ def test_auto_chunk_is_the_smallest_that_the_conditions_controllers_declare():
     lqg = dataclasses.replace(load_config(["conditions=[lqg]"]), episodes=12_000)
     assert runfolder.fingerprint(big) == runfolder.fingerprint(with_mc(big, chunk_size=1000))
     assert runfolder.fingerprint(lqg)["mc"]["chunk_size"] == 5000
-    assert runfolder.execution_config(lqg)["mc"] == {**runfolder.execution_config(lqg)["mc"], "chunk_size": 5000,
-                                                    "chunk_size_setting": "auto"}
+    ran = runfolder.execution_config(lqg)["mc"]
+    assert (ran["chunk_size"], ran["chunk_size_setting"]) == (5000, "auto")
     assert "chunk_size_setting" not in runfolder.execution_config(with_mc(lqg, chunk_size=700))["mc"]
     with pytest.raises(ValueError, match=r"register\('x'\): chunk_size must be an integer >= 1 or None, not 0"):
         controllers.register("x", object, lambda s, c: None, chunk_size=0)

@@ -48,5 +48,5 @@ def build(settings: ConstantConfig, ctx: controllers.Context) -> controllers.Con
                                   info={})
 
 
-# chunk_size: 7.2x the paper agent at 1 000 episodes per chunk, 8.1x at 5 000 (docs/benchmark.md)
+# chunk_size: 7.2x the paper agent in chunks of 1 000, 8.1x at 5 000 (2026-12-18, docs/benchmark.md)
 controllers.register(NAME, ConstantConfig, build, chunk_size=5000)

@@ -126,8 +126,8 @@ def build(settings: LQGConfig, ctx: controllers.Context) -> controllers.Controll
                                   info={f: field for f in Info._fields})
 
 
-# chunk_size: 2 x 20 000 episodes on a 2-core CPU ran 4.1x the paper agent at 1 000 episodes per chunk and
-# 4.7-5.2x at 5 000 (docs/benchmark.md, "Chunk size against controller")
+# chunk_size: 20 000 episodes on a 2-core CPU, 2026-12-18: 89 471 episodes/s in chunks of 1 000, 93 701 in chunks
+# of 5 000 (5.1x and 5.3x the paper agent; docs/benchmark.md, "Every condition alone")
 controllers.register(NAME, LQGConfig, build, section="lqg", chunk_size=5000)
 
 __all__ = ["NAME", "Info", "LQGConfig", "Params", "State", "UnreachableGoal", "build", "init", "step"]

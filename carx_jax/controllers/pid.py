@@ -146,5 +146,5 @@ def build(settings: PIDConfig, ctx: controllers.Context) -> controllers.Controll
                                   info={f: field for f in Info._fields})
 
 
-# chunk_size: 7.5x the paper agent at 1 000 episodes per chunk, 7.9x at 2 000 and 5 000 (docs/benchmark.md)
+# chunk_size: 7.5x the paper agent in chunks of 1 000, 7.9x at 2 000 and 5 000 (2026-12-18, docs/benchmark.md)
 controllers.register(NAME, PIDConfig, build, chunk_size=5000)

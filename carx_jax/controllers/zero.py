@@ -28,5 +28,5 @@ def build(settings: ZeroConfig, ctx: controllers.Context) -> controllers.Control
     return controllers.Controller(name=NAME, init=init, step=step, params=(), layout=(n_inputs, ctx.dtype), info={})
 
 
-# chunk_size: 6.8x the paper agent at 1 000 episodes per chunk, 7.4-7.5x at 2 000 and 5 000 (docs/benchmark.md)
+# chunk_size: 6.8x the paper agent in chunks of 1 000, 7.4-7.5x at 2 000 and 5 000 (2026-12-18, docs/benchmark.md)
 controllers.register(NAME, ZeroConfig, build, chunk_size=5000)

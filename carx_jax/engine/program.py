@@ -220,8 +220,13 @@ def resident_inputs(prog: Programs, plant_params, group_params: list, goal, sett
     return Resident(pp, constants, tuple(params), gl, tol, dict(zip(counts, n_real)), sd, noise_in[1])
 
 
-class _Slot(NamedTuple):
-    index: int
+class _Slot:
+    """Where a leaf of :func:`resident_inputs` sits in its one ``device_put`` (a leaf, not a pytree)."""
+
+    __slots__ = ("index",)
+
+    def __init__(self, index: int):
+        self.index = index
 
 
 def clear_compiled() -> None:
