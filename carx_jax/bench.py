@@ -346,10 +346,29 @@ def main(argv=None) -> int:
                         help="only time the one-step optimisers (stationary, exact, grid) on the paper's experiment")
     parser.add_argument("--horizon", action="store_true",
                         help="only time planning H steps ahead (H = 1, 2, 3, 5, 10; newton, the nested solvers, optax)")
+    parser.add_argument("--kernels", metavar="NAMES", default=None,
+                        help="only trace a warm run of each named condition preset (comma separated; name@N: chunks "
+                             "of N) and rank its kernels with the source lines behind them (writes kernels.json)")
+    parser.add_argument("--kernel-episodes", type=int, default=2000, help="episodes per condition of --kernels")
     parser.add_argument("--variant-episodes", type=int, default=10000,
                         help="episodes per condition of --plants, --optimizers and --horizon")
     args = parser.parse_args(argv)
+    if args.kernels is not None:
+        from carx_jax import bench_kernels
+
+        bench_kernels.enable_kernel_events()  # before JAX starts its backend, as the device count
     split_host_devices()  # as the carx-jax command does (before JAX starts its backend)
+    if args.kernels is not None:
+        names = [c.strip() for c in args.kernels.split(",") if c.strip()]
+        if not names:
+            parser.error("--kernels: name at least one condition preset (e.g. --kernels coupled,lqg)")
+        from carx_jax.checks import ConfigError
+
+        try:
+            bench_kernels.run(names, 200 if args.quick else args.kernel_episodes, pathlib.Path(args.out))
+        except ConfigError as err:
+            parser.error(f"--kernels: {err}")
+        return 0
     if args.peer:
         from carx_jax import bench_peer
 

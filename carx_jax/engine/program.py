@@ -229,6 +229,11 @@ class _Slot:
         self.index = index
 
 
+def compiled_programs() -> list[Programs]:
+    """The compiled chunk programs held now, oldest first (for inspection: their HLO, their cost)."""
+    return list(_COMPILED.values())
+
+
 def clear_compiled() -> None:
     """Forget the compiled chunk programs: the next run compiles (or loads the cache) again."""
     _COMPILED.clear()
