@@ -6,6 +6,8 @@ For each named condition preset, a warm :func:`carx_jax.montecarlo.run` is trace
 devices. Each kernel is then traced back, through the compiled program's HLO metadata, to
 the lines of ``carx_jax`` that produced it (the innermost first), so that a row reads, say,
 ``select_reduce_fusion  26.3 ms/chunk  17%  efe.py:202 pick < efe.py:206 lowest_index_min``.
+A fusion's own metadata is that of its root operation; the lines behind the operations
+fused into it are listed after it (``fused in:``, the most frequent first).
 
 XLA's CPU runtime reports kernels to the profiler only with
 ``--xla_cpu_enable_xprof_traceme=true`` in ``XLA_FLAGS`` before the backend starts:
@@ -86,13 +88,31 @@ def hlo_sources(text: str, package: str = "carx_jax") -> dict[str, dict]:
             frame_id = parent
         return out
 
+    # the lines behind the operations inside each fused computation (a fusion's own metadata is its root's)
+    inside: dict = {}
+    current = None
+    for line in text.splitlines():
+        head = re.match(r"^%([\w.\-]+) \(", line)
+        if head:
+            current = inside.setdefault(head.group(1), collections.Counter())
+        elif line.startswith("}"):
+            current = None
+        elif current is not None:
+            frame = re.search(r"stack_frame_id=(\d+)", line)
+            where = stack(int(frame.group(1))) if frame else []
+            if where:
+                current[where[0]] += 1
+
     found = {}
     for m in re.finditer(r"^\s*(?:ROOT )?%([\w.\-]+) = .*?metadata=\{([^}]*)\}", text, re.MULTILINE):
         meta = m.group(2)
         op = re.search(r'op_name="([^"]*)"', meta)
         frame = re.search(r"stack_frame_id=(\d+)", meta)
-        found[m.group(1)] = {"op_name": op.group(1) if op else "",
-                             "source": stack(int(frame.group(1))) if frame else []}
+        source = stack(int(frame.group(1))) if frame else []
+        called = re.search(r"calls=%([\w.\-]+)", m.group(0))
+        lines = inside.get(called.group(1), collections.Counter()) if called else collections.Counter()
+        found[m.group(1)] = {"op_name": op.group(1) if op else "", "source": source,
+                             "also": [w for w, _ in lines.most_common() if not source or w != source[0]][:3]}
     return found
 
 
@@ -173,10 +193,10 @@ def profile(cfg, top: int = 15) -> dict:
     for (module, op), ns in excl.most_common():
         if op.split(".")[0] in _CONTROL_FLOW and ns < 0.01 * total:
             continue
-        info = sources.get((module, op), {"op_name": "", "source": []})
+        info = sources.get((module, op), {"op_name": "", "source": [], "also": []})
         rows.append({"kernel": op, "module": module, "ms_per_chunk": ns / 1e6 / chunks,
                      "calls_per_chunk": calls[(module, op)] / chunks, "share": ns / total if total else math.nan,
-                     "op_name": info["op_name"], "source": info["source"][:3]})
+                     "op_name": info["op_name"], "source": info["source"][:3], "also": info["also"]})
     return {"conditions": [c.name for c in cfg.conditions], "episodes": cfg.episodes, "chunk_episodes": size,
             "chunks": chunks, "devices": len(jax.devices()), "traced_wall_s": wall,
             "kernel_ms_per_chunk": total / 1e6 / chunks, "kernels": len(rows), "top": rows[:top], "all": rows}
@@ -189,6 +209,8 @@ def print_profile(name: str, prof: dict) -> None:
     print(f"    {'kernel':34s} {'ms/chunk':>9s} {'share':>6s} {'calls':>7s}  source (innermost first)")
     for r in prof["top"]:
         src = " < ".join(r["source"][:2]) or r["op_name"].rsplit("/", 1)[-1]
+        if r["also"]:
+            src += " (fused in: " + ", ".join(r["also"][:2]) + ")"
         print(f"    {r['kernel'][:34]:34s} {r['ms_per_chunk']:9.2f} {100 * r['share']:5.1f}% {r['calls_per_chunk']:7.0f}  "
               f"{src}", flush=True)
 

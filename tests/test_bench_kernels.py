@@ -37,6 +37,13 @@ StackFrames
 3 {file_location_id=3 parent_frame_id=2}
 4 {file_location_id=4 parent_frame_id=3}
 
+%c (q: f64[4]) -> f64[4] {
+  %q = f64[4]{0} parameter(0)
+  %log = f64[4]{0} log(%q), metadata={op_name="jit(run)/log" stack_frame_id=3}
+  %log.1 = f64[4]{0} log(%log), metadata={op_name="jit(run)/log" stack_frame_id=3}
+  ROOT %r = f64[4]{0} add(%log.1, %q), metadata={op_name="jit(run)/add" stack_frame_id=4}
+}
+
 ENTRY %main (p: f64[4]) -> f64[4] {
   %p = f64[4]{0} parameter(0)
   %select_reduce_fusion = f64[4]{0} fusion(%p), kind=kLoop, calls=%c, metadata={op_name="jit(run)/reduce" stack_frame_id=4}
@@ -50,8 +57,10 @@ def test_hlo_metadata_names_the_package_lines_behind_each_kernel():
     assert found["select_reduce_fusion"] == {
         "op_name": "jit(run)/reduce",
         "source": ["agent/efe.py:205 lowest_index_min", "agent/efe.py:433 act", "engine/program.py:90 run"],
+        "also": ["agent/efe.py:433 act"],  # the two logs fused into it; the root's own line is not repeated
     }
     assert found["copy.3"]["source"] == ["engine/program.py:90 run"]  # the user's script is not the package's
+    assert found["copy.3"]["also"] == []  # not a fusion
     assert "p" not in found  # no metadata: nothing to say
 
 
