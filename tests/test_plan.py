@@ -84,6 +84,64 @@ def test_modified_cholesky_solves_and_makes_a_descent_direction(rng):
     assert np.all(np.isfinite(d)) and float(d @ b) > 0  # -d descends along -grad = -b
 
 
+def _minimised(pbs, warm, spec):
+    return jax.jit(jax.vmap(lambda p, w: plan.minimise(p, w, spec)))(pbs, warm)
+
+
+def test_newtons_speed_settings_keep_the_plans_feasible_and_descending():
+    """``agent.opt.line_search`` and ``agent.opt.race`` (issue 10's speed, opt-in): on random problems the
+    plans stay in the box and finite, never end above the best start (Newton's scored line search keeps
+    s = 0), a race never ends above the starts it keeps, and the default settings are the planner's own."""
+    rng = np.random.default_rng(7)
+    n, p = 200, 5
+    pbs = jax.tree.map(lambda *x: jnp.stack(x), *[random_problem(rng, k=1, h=5, d=7, p=p) for _ in range(n)])
+    warm = jnp.asarray(rng.uniform(-1, 1, (n, p)))
+    value = jax.jit(jax.vmap(plan.value))
+    starts = jax.vmap(lambda pb, w: plan.starts(pb, w, 6))(pbs, warm)  # (n, 6, P)
+    best_start = np.min(np.asarray(jax.vmap(jax.vmap(plan.value, in_axes=(None, 0)))(pbs, starts)), axis=1)
+    base = plan.PlanSpec(horizon=5)
+    full = np.asarray(value(pbs, _minimised(pbs, warm, base)))
+    explicit = np.asarray(value(pbs, _minimised(pbs, warm, base._replace(line_search=plan.LINE_SEARCH, race=(0, 0)))))
+    assert np.array_equal(full, explicit)
+    for ls, race in [(3, (0, 0)), (1, (0, 0)), (10, (3, 2)), (10, (1, 1)), (3, (3, 2))]:
+        spec = base._replace(line_search=ls, race=race)
+        v = np.asarray(_minimised(pbs, warm, spec))
+        j = np.asarray(value(pbs, v))
+        assert np.all(np.isfinite(v)) and np.all(np.abs(v) <= 1.0), (ls, race)
+        assert np.all(j <= best_start + 1e-12 * np.maximum(1, np.abs(best_start))), (ls, race)
+        if race != (0, 0):  # the survivors' early plans: J no larger at the end than at the best of them
+            early = jax.vmap(jax.vmap(lambda pb, s: plan.newton(pb, s, race[0], ls), in_axes=(None, 0)))(pbs, starts)
+            j_early = np.asarray(jax.vmap(jax.vmap(plan.value, in_axes=(None, 0)))(pbs, early))
+            assert np.all(j <= j_early.min(axis=1) + 1e-12 * np.maximum(1, np.abs(j_early.min(axis=1)))), race
+        # cheaper settings may stop short, never beyond the full planner's best by construction; most
+        # problems reach the same J
+        close = np.abs(j - full) <= 1e-9 * np.maximum(1, np.abs(full))
+        assert close.mean() >= 0.9, (ls, race, close.mean())
+
+
+@pytest.mark.parametrize("overrides,field,words", [
+    (["agent.optimizer=newton", "agent.horizon=3", "agent.opt.line_search=0"], "agent.opt.line_search",
+     ">= 1 and <= 30"),
+    (["agent.optimizer=newton", "agent.horizon=3", "agent.opt.race=[10,2]"], "agent.opt.race",
+     "< agent.opt.steps (10)"),
+    (["agent.optimizer=newton", "agent.horizon=3", "agent.opt.steps=4", "agent.opt.race=[4,2]"], "agent.opt.race",
+     "< agent.opt.steps (4)"),
+    (["agent.optimizer=newton", "agent.horizon=3", "agent.opt.race=[3,7]"], "agent.opt.race",
+     "<= agent.opt.restarts (6)"),
+    (["agent.optimizer=newton", "agent.horizon=3", "agent.opt.restarts=2", "agent.opt.race=[3,3]"], "agent.opt.race",
+     "<= agent.opt.restarts (2)"),
+    (["agent.optimizer=newton", "agent.horizon=3", "agent.opt.race=[3,0]"], "agent.opt.race", ">= 1"),
+    (["agent.optimizer=newton", "agent.horizon=3", "agent.opt.race=[3]"], "agent.opt.race", "[0, 0] (off)"),
+    (["agent.optimizer=optax", "agent.horizon=3", "agent.opt.race=[3,2]"], "agent.opt.race",
+     "newton only (it is optax)"),
+    (["agent.opt.line_search=4"], "agent.opt.line_search", "newton only (it is stationary)"),
+])
+def test_newtons_speed_settings_say_what_is_allowed(overrides, field, words):
+    with pytest.raises(checks.ConfigError) as err:
+        carx_jax.load_config(overrides)
+    assert str(err.value).startswith(field) and words in str(err.value), str(err.value)
+
+
 # --------------------------------------------------------------------------- H = 1 against the exact minimiser
 
 D1, J1 = 6, 4

@@ -57,6 +57,8 @@ class PlanSpec(NamedTuple):
     learning_rate: float = 0.05
     constraint: str = "project"
     barrier: tuple[float, float] = (1e-2, 1e-10)
+    line_search: int = LINE_SEARCH
+    race: tuple[int, int] = (0, 0)
 
 
 class Problem(NamedTuple):
@@ -238,16 +240,16 @@ def first_minimum(values: Array) -> Array:
 # --------------------------------------------------------------------------- optimisers
 
 
-def newton(pb: Problem, v0: Array, steps: int) -> Array:
+def newton(pb: Problem, v0: Array, steps: int, line_search: int = LINE_SEARCH) -> Array:
     """``steps`` iterations of projected Newton from v0 (inside [lo, hi]).
 
     Each iteration: the variables at a bound whose gradient points outward are held (they
     take the gradient as direction, which the projection cancels); the others take the
     modified-Cholesky Newton direction of their block of the Hessian; the plans
-    clip(v - s d) for s = 1, 1/2, ..., 2^-9 and s = 0 are scored at once and the lowest J kept,
-    so J never rises and the iterates never leave the box.
+    clip(v - s d) for s = 1, 1/2, ..., 2^-(line_search - 1) and s = 0 are scored at once and the
+    lowest J kept, so J never rises and the iterates never leave the box.
     """
-    steps_sizes = jnp.asarray([2.0 ** -k for k in range(LINE_SEARCH)] + [0.0], v0.dtype)
+    steps_sizes = jnp.asarray([2.0 ** -k for k in range(line_search)] + [0.0], v0.dtype)
 
     parts = hessian_parts(pb)
 
@@ -343,8 +345,20 @@ def minimise(pb: Problem, warm: Array, spec: PlanSpec, lead: int = 0) -> Array:
     rule of the one-step agents, and a lead of -0 becomes +0.
     """
     begin = starts(pb, warm, spec.restarts)
-    if spec.optimizer == "newton":
-        ends = jax.vmap(lambda s: newton(pb, s, spec.steps))(begin)
+    race, survivors = spec.race
+    if spec.optimizer == "newton" and race > 0:
+        # every start runs `race` iterations; the `survivors` with the lowest J (the lowest start on a
+        # tie) run the rest, in that order
+        early = jax.vmap(lambda s: newton(pb, s, race, spec.line_search))(begin)
+        scores = jax.vmap(lambda t: value(pb, t))(early)
+        picks = []
+        for _ in range(survivors):
+            k = first_minimum(scores)
+            picks.append(k)
+            scores = scores.at[k].set(jnp.inf)
+        ends = jax.vmap(lambda s: newton(pb, s, spec.steps - race, spec.line_search))(early[jnp.stack(picks)])
+    elif spec.optimizer == "newton":
+        ends = jax.vmap(lambda s: newton(pb, s, spec.steps, spec.line_search))(begin)
     else:
         ends = jax.vmap(lambda s: optax_run(pb, s, spec))(begin)
     scores = jax.vmap(lambda t: value(pb, t))(ends)

@@ -72,6 +72,10 @@ class OptConfig:
     ``method``/``learning_rate``: the optax optimiser (the rate decays geometrically to 1e-4 of
     this over the steps; lbfgs takes its own steps). ``constraint``: the limits by projection
     or by a log barrier whose weight falls from ``barrier[0]`` to ``barrier[1]`` (optax).
+    ``line_search`` (newton): the step sizes 1, 1/2, ..., 2^-(line_search - 1), and 0, scored in
+    each iteration. ``race`` (newton): [k, m] with k > 0: every start runs k iterations and the m
+    with the lowest J run the rest; [0, 0] runs every start all the way. Both trade accuracy for
+    speed (docs/planning.md#speed); the defaults are the planner as it was measured and committed.
     """
 
     steps: int | None = None
@@ -80,11 +84,25 @@ class OptConfig:
     learning_rate: float = 0.05
     constraint: str = "project"
     barrier: tuple[float, ...] = (1e-2, 1e-10)
+    line_search: int = plan.LINE_SEARCH
+    race: tuple[int, ...] = (0, 0)
 
     def __post_init__(self):
         if self.steps is not None:
             checks.int_at_least("agent.opt.steps", self.steps, 1)
         checks.int_between("agent.opt.restarts", self.restarts, 1, len(plan.START_NAMES))
+        checks.int_between("agent.opt.line_search", self.line_search, 1, 30)
+        if len(self.race) != 2:
+            raise checks.ConfigError("agent.opt.race", list(self.race), "must be [iterations every start runs, starts "
+                                     "that run the rest], or [0, 0] (off)")
+        if tuple(self.race) != (0, 0):
+            newton_steps = 10 if self.steps is None else self.steps
+            if not 0 < self.race[0] < newton_steps:
+                raise checks.ConfigError("agent.opt.race", list(self.race), f"the first entry must be an integer "
+                                         f">= 1 and < agent.opt.steps ({newton_steps}), or the race [0, 0] (off)")
+            if not 1 <= self.race[1] <= self.restarts:
+                raise checks.ConfigError("agent.opt.race", list(self.race), f"the second entry must be an integer "
+                                         f">= 1 and <= agent.opt.restarts ({self.restarts})")
         checks.choice("agent.opt.method", self.method, plan.METHODS)
         checks.positive("agent.opt.learning_rate", self.learning_rate)
         checks.choice("agent.opt.constraint", self.constraint, plan.CONSTRAINTS)
@@ -163,6 +181,13 @@ class AgentConfig:
         if self.horizon > 1 and self.optimizer in ONE_STEP:
             raise checks.ConfigError("agent.optimizer", self.optimizer, f"plans one step only; with agent.horizon = "
                                      f"{self.horizon} use one of {', '.join(plan.OPTIMIZERS)}")
+        newton_only = {"agent.opt.line_search": self.opt.line_search != plan.LINE_SEARCH,
+                       "agent.opt.race": tuple(self.opt.race) != (0, 0)}
+        for field, changed in newton_only.items():
+            if changed and self.optimizer != "newton":
+                value = getattr(self.opt, field.rsplit(".", 1)[1])
+                raise checks.ConfigError(field, list(value) if isinstance(value, tuple) else value,
+                                         f"applies to agent.optimizer = newton only (it is {self.optimizer})")
         if self.optimizer == "exact" and self.grid_search == "full":
             raise checks.ConfigError("agent.grid_search", self.grid_search,
                                      "must be stationary with agent.optimizer = exact (which uses no grid)")
@@ -187,7 +212,8 @@ class AgentConfig:
         return plan.PlanSpec(horizon=self.horizon, optimizer=self.optimizer, steps=steps, restarts=self.opt.restarts,
                              solver=self.nested.solver, iters=self.nested.iters, method=self.opt.method,
                              learning_rate=self.opt.learning_rate, constraint=self.opt.constraint,
-                             barrier=tuple(self.opt.barrier))
+                             barrier=tuple(self.opt.barrier), line_search=self.opt.line_search,
+                             race=tuple(self.opt.race))
 
     @property
     def search(self) -> str:
