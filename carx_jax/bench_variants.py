@@ -47,6 +47,9 @@ HORIZONS = (
     ("H = 5, newton, gauss_seidel x 3", ["agent.optimizer=newton", "agent.horizon=5",
                                          "agent.nested.solver=gauss_seidel"]),
     ("H = 5, newton, team", ["agent.optimizer=newton", "agent.horizon=5", "agent.nested.solver=team"]),
+    ("H = 5, newton, jacobi x 3, race [3, 2]", ["agent.optimizer=newton", "agent.horizon=5", "agent.opt.race=[3,2]"]),
+    ("H = 5, newton, jacobi x 3, race [3, 2], line_search 3",
+     ["agent.optimizer=newton", "agent.horizon=5", "agent.opt.race=[3,2]", "agent.opt.line_search=3"]),
     ("H = 5, optax adam (200 steps), jacobi x 3", ["agent.optimizer=optax", "agent.horizon=5"]),
 )
 
