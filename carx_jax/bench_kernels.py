@@ -161,8 +161,9 @@ def kernel_times(xplane: str) -> tuple[dict, dict]:
     return excl, calls
 
 
-def profile(cfg, top: int = 15) -> dict:
-    """Trace one warm run of ``cfg`` (after a first, compiling one) and rank its kernels."""
+def profile(cfg, top: int = 40) -> dict:
+    """Trace one warm run of ``cfg`` (after a first, compiling one) and rank its kernels: the ``top``
+    ones row by row, the rest summed."""
     import jax
 
     from carx_jax import montecarlo
@@ -197,17 +198,20 @@ def profile(cfg, top: int = 15) -> dict:
         rows.append({"kernel": op, "module": module, "ms_per_chunk": ns / 1e6 / chunks,
                      "calls_per_chunk": calls[(module, op)] / chunks, "share": ns / total if total else math.nan,
                      "op_name": info["op_name"], "source": info["source"][:3], "also": info["also"]})
+    rest = rows[top:]
     return {"conditions": [c.name for c in cfg.conditions], "episodes": cfg.episodes, "chunk_episodes": size,
             "chunks": chunks, "devices": len(jax.devices()), "traced_wall_s": wall,
-            "kernel_ms_per_chunk": total / 1e6 / chunks, "kernels": len(rows), "top": rows[:top], "all": rows}
+            "kernel_ms_per_chunk": total / 1e6 / chunks, "kernels": len(rows), "top": rows[:top],
+            "rest": {"kernels": len(rest), "ms_per_chunk": sum(r["ms_per_chunk"] for r in rest),
+                     "share": sum(r["share"] for r in rest)}}
 
 
-def print_profile(name: str, prof: dict) -> None:
+def print_profile(name: str, prof: dict, rows: int = 15) -> None:
     print(f"  {name}: {prof['episodes']} episodes in {prof['chunks']} chunks of {prof['chunk_episodes']}, "
           f"{prof['devices']} devices, traced {prof['traced_wall_s']:.2f} s; kernels "
           f"{prof['kernel_ms_per_chunk']:.1f} ms per chunk (all devices), {prof['kernels']} kernels", flush=True)
     print(f"    {'kernel':34s} {'ms/chunk':>9s} {'share':>6s} {'calls':>7s}  source (innermost first)")
-    for r in prof["top"]:
+    for r in prof["top"][:rows]:
         src = " < ".join(r["source"][:2]) or r["op_name"].rsplit("/", 1)[-1]
         if r["also"]:
             src += " (fused in: " + ", ".join(r["also"][:2]) + ")"
@@ -215,7 +219,7 @@ def print_profile(name: str, prof: dict) -> None:
               f"{src}", flush=True)
 
 
-def run(names: list[str], episodes: int, out: pathlib.Path, top: int = 15) -> dict:
+def run(names: list[str], episodes: int, out: pathlib.Path, top: int = 40) -> dict:
     """Profile each named preset alone (``episodes`` each) and write ``kernels.json``.
 
     Raises:

@@ -98,9 +98,11 @@ def test_kernels_mode_ranks_a_warm_runs_kernels(tmp_path):
     report = json.loads((tmp_path / "kernels.json").read_text())
     prof = report["conditions"]["lqg"]
     assert prof["episodes"] == 64 and prof["chunks"] == 1 and prof["devices"] >= 1
-    rows = prof["all"]
-    assert len(rows) >= 10 and all(r["ms_per_chunk"] >= 0 for r in rows)
-    assert sum(r["share"] for r in rows) == pytest.approx(1.0, abs=0.02)  # control flow under 1% is left out
+    rows = prof["top"]
+    assert len(rows) == 40 and all(r["ms_per_chunk"] >= 0 for r in rows)
+    assert prof["rest"]["kernels"] == prof["kernels"] - 40
+    # control flow under 1% is left out
+    assert sum(r["share"] for r in rows) + prof["rest"]["share"] == pytest.approx(1.0, abs=0.02)
     assert [r["ms_per_chunk"] for r in rows] == sorted((r["ms_per_chunk"] for r in rows), reverse=True)
     # the plant's and the controller's kernels are traced to their modules
     sources = " ".join(s for r in rows for s in r["source"])
