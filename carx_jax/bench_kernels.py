@@ -7,7 +7,9 @@ devices. Each kernel is then traced back, through the compiled program's HLO met
 the lines of ``carx_jax`` that produced it (the innermost first), so that a row reads, say,
 ``select_reduce_fusion  26.3 ms/chunk  17%  efe.py:202 pick < efe.py:206 lowest_index_min``.
 A fusion's own metadata is that of its root operation; the lines behind the operations
-fused into it are listed after it (``fused in:``, the most frequent first).
+fused into it are listed after it (``fused in:``, the most frequent first), and so are the
+elements of costly functions (:data:`COSTLY`: logarithms, exponentials, roots, divisions)
+it computes per call, which on the CPU are mostly a library call each.
 
 XLA's CPU runtime reports kernels to the profiler only with
 ``--xla_cpu_enable_xprof_traceme=true`` in ``XLA_FLAGS`` before the backend starts:
@@ -32,6 +34,9 @@ import tempfile
 import time
 
 TRACE_FLAG = "--xla_cpu_enable_xprof_traceme=true"
+#: the HLO functions that cost far more than a multiply-add (on the CPU, mostly library calls per element)
+COSTLY = ("log", "log-plus-one", "exponential", "exponential-minus-one", "sqrt", "rsqrt", "cbrt", "divide",
+          "power", "tanh", "logistic", "erf", "sine", "cosine", "tan", "atan2")
 _CONTROL_FLOW = ("while", "conditional", "call")  # their events enclose their bodies' kernels
 
 
@@ -88,13 +93,16 @@ def hlo_sources(text: str, package: str = "carx_jax") -> dict[str, dict]:
             frame_id = parent
         return out
 
-    # the lines behind the operations inside each fused computation (a fusion's own metadata is its root's)
+    # the lines behind the operations inside each fused computation (a fusion's own metadata is its root's),
+    # and how many elements of costly functions each computes per call
     inside: dict = {}
+    costly: dict = {}
     current = None
     for line in text.splitlines():
         head = re.match(r"^%([\w.\-]+) \(", line)
         if head:
             current = inside.setdefault(head.group(1), collections.Counter())
+            counts = costly.setdefault(head.group(1), collections.Counter())
         elif line.startswith("}"):
             current = None
         elif current is not None:
@@ -102,6 +110,9 @@ def hlo_sources(text: str, package: str = "carx_jax") -> dict[str, dict]:
             where = stack(int(frame.group(1))) if frame else []
             if where:
                 current[where[0]] += 1
+            op = re.match(r"^\s*(?:ROOT )?%[\w.\-]+ = \w+\[([\d,]*)\]\S* ([a-z\-]+)\(", line)
+            if op and op.group(2) in COSTLY:
+                counts[op.group(2)] += math.prod(int(d) for d in op.group(1).split(",") if d)
 
     found = {}
     for m in re.finditer(r"^\s*(?:ROOT )?%([\w.\-]+) = .*?metadata=\{([^}]*)\}", text, re.MULTILINE):
@@ -112,7 +123,8 @@ def hlo_sources(text: str, package: str = "carx_jax") -> dict[str, dict]:
         called = re.search(r"calls=%([\w.\-]+)", m.group(0))
         lines = inside.get(called.group(1), collections.Counter()) if called else collections.Counter()
         found[m.group(1)] = {"op_name": op.group(1) if op else "", "source": source,
-                             "also": [w for w, _ in lines.most_common() if not source or w != source[0]][:3]}
+                             "also": [w for w, _ in lines.most_common() if not source or w != source[0]][:3],
+                             "costly": dict(costly.get(called.group(1), {})) if called else {}}
     return found
 
 
@@ -194,10 +206,13 @@ def profile(cfg, top: int = 40) -> dict:
     for (module, op), ns in excl.most_common():
         if op.split(".")[0] in _CONTROL_FLOW and ns < 0.01 * total:
             continue
-        info = sources.get((module, op), {"op_name": "", "source": [], "also": []})
+        info = sources.get((module, op), {"op_name": "", "source": [], "also": [], "costly": {}})
         rows.append({"kernel": op, "module": module, "ms_per_chunk": ns / 1e6 / chunks,
                      "calls_per_chunk": calls[(module, op)] / chunks, "share": ns / total if total else math.nan,
-                     "op_name": info["op_name"], "source": info["source"][:3], "also": info["also"]})
+                     "op_name": info["op_name"], "source": info["source"][:3], "also": info["also"],
+                     "costly_per_call": info["costly"],
+                     # the kernel's time over its costly elements: an upper bound of what each costs
+                     "ns_per_costly": ns / calls[(module, op)] / sum(info["costly"].values()) if info["costly"] else None})
     rest = rows[top:]
     return {"conditions": [c.name for c in cfg.conditions], "episodes": cfg.episodes, "chunk_episodes": size,
             "chunks": chunks, "devices": len(jax.devices()), "traced_wall_s": wall,
@@ -215,6 +230,9 @@ def print_profile(name: str, prof: dict, rows: int = 15) -> None:
         src = " < ".join(r["source"][:2]) or r["op_name"].rsplit("/", 1)[-1]
         if r["also"]:
             src += " (fused in: " + ", ".join(r["also"][:2]) + ")"
+        if r["costly_per_call"]:
+            costly = ", ".join(f"{n} {f}" for f, n in sorted(r["costly_per_call"].items(), key=lambda x: -x[1]))
+            src += f" [{costly} per call: at most {r['ns_per_costly']:.1f} ns each]"
         print(f"    {r['kernel'][:34]:34s} {r['ms_per_chunk']:9.2f} {100 * r['share']:5.1f}% {r['calls_per_chunk']:7.0f}  "
               f"{src}", flush=True)
 

@@ -58,9 +58,10 @@ def test_hlo_metadata_names_the_package_lines_behind_each_kernel():
         "op_name": "jit(run)/reduce",
         "source": ["agent/efe.py:205 lowest_index_min", "agent/efe.py:433 act", "engine/program.py:90 run"],
         "also": ["agent/efe.py:433 act"],  # the two logs fused into it; the root's own line is not repeated
+        "costly": {"log": 8},  # two logs of 4 elements each
     }
     assert found["copy.3"]["source"] == ["engine/program.py:90 run"]  # the user's script is not the package's
-    assert found["copy.3"]["also"] == []  # not a fusion
+    assert found["copy.3"]["also"] == [] and found["copy.3"]["costly"] == {}  # not a fusion
     assert "p" not in found  # no metadata: nothing to say
 
 
@@ -107,4 +108,11 @@ def test_kernels_mode_ranks_a_warm_runs_kernels(tmp_path):
     # the plant's and the controller's kernels are traced to their modules
     sources = " ".join(s for r in rows for s in r["source"])
     assert "plants/msd.py" in sources and "controllers/lqg.py" in sources and "engine/tally.py" in sources
+    # the noise's normal transform: a log1p and a square root per number drawn (91 x 2 per episode; a call
+    # runs on one device's share of the 64)
+    noise = [r for r in rows if r["module"] == "jit_noise" and r["costly_per_call"].get("log-plus-one")]
+    assert noise and noise[0]["costly_per_call"]["log-plus-one"] >= 91 * 2 * 64 // prof["devices"]
+    assert noise[0]["costly_per_call"]["sqrt"] == noise[0]["costly_per_call"]["log-plus-one"]
+    per_call_ns = noise[0]["ms_per_chunk"] * 1e6 / noise[0]["calls_per_chunk"]
+    assert noise[0]["ns_per_costly"] == pytest.approx(per_call_ns / sum(noise[0]["costly_per_call"].values()))
     assert "lqg:" in out.stdout and "ms/chunk" in out.stdout
