@@ -181,6 +181,10 @@ def profile(cfg, top: int = 40) -> dict:
     from carx_jax import montecarlo
     from carx_jax.engine import budget, program
 
+    if jax.default_backend() == "cpu" and TRACE_FLAG not in os.environ.get("XLA_FLAGS", "").split():
+        raise RuntimeError(f"XLA's CPU runtime reports its kernels only with {TRACE_FLAG} in XLA_FLAGS before JAX "
+                           "starts its backend: call bench_kernels.enable_kernel_events() first, or run "
+                           "carx-jax-bench --kernels")
     program.clear_compiled()
     montecarlo.run(cfg)  # compiles
     sources: dict = {}

@@ -80,6 +80,17 @@ def test_the_trace_flag_is_added_once(monkeypatch):
     assert env["XLA_FLAGS"].split() == ["--xla_force_host_platform_device_count=2", bench_kernels.TRACE_FLAG]
 
 
+def test_profiling_without_kernel_events_says_how_to_get_them(monkeypatch):
+    """This process's backend started without the flag: a trace would hold no kernels, so say so."""
+    import jax
+
+    if jax.default_backend() != "cpu":
+        pytest.skip("the flag is XLA's CPU runtime's")
+    monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", "").replace(bench_kernels.TRACE_FLAG, ""))
+    with pytest.raises(RuntimeError, match="xla_cpu_enable_xprof_traceme"):
+        bench_kernels.profile(bench._cfg(8))
+
+
 @pytest.mark.parametrize("value", ["", ",", "nosuch"])
 def test_kernels_needs_known_presets(value, monkeypatch, capsys, tmp_path):
     monkeypatch.setenv("XLA_FLAGS", os.environ.get("XLA_FLAGS", ""))  # restored after the test
