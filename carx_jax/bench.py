@@ -219,6 +219,11 @@ def _survey(every: bool) -> dict:
     return {"skip_unfit": every, "plan_episodes": SURVEY_PLAN_EPISODES if every else None}
 
 
+def _names(text: str) -> list[str]:
+    """The entries of a comma-separated option, blanks dropped."""
+    return [c.strip() for c in text.split(",") if c.strip()]
+
+
 def _condition_entry(entry: str) -> tuple[str, int | None]:
     """``name`` or ``name@chunk`` (a condition timed with ``mc.chunk_size=chunk``)."""
     if "@" not in entry:
@@ -359,7 +364,7 @@ def main(argv=None) -> int:
         bench_kernels.enable_kernel_events()  # before JAX starts its backend, as the device count
     split_host_devices()  # as the carx-jax command does (before JAX starts its backend)
     if args.kernels is not None:
-        names = [c.strip() for c in args.kernels.split(",") if c.strip()]
+        names = _names(args.kernels)
         if not names:
             parser.error("--kernels: name at least one condition preset (e.g. --kernels coupled,lqg)")
         from carx_jax.checks import ConfigError
@@ -389,7 +394,7 @@ def main(argv=None) -> int:
     if args.only_conditions:
         from carx_jax.conditions import preset_names
 
-        names = preset_names() if args.conditions in ("all", "none") else [c.strip() for c in args.conditions.split(",")]
+        names = preset_names() if args.conditions in ("all", "none") else _names(args.conditions)
         print(f"carx-jax-bench --only-conditions on {jax.devices()[0]} ({os.cpu_count()} cores)", flush=True)
         rows = time_conditions(names, 500 if args.quick else args.condition_episodes,
                                **_survey(args.conditions in ("all", "none")))
@@ -446,7 +451,7 @@ def main(argv=None) -> int:
     if args.conditions != "none":
         from carx_jax.conditions import preset_names
 
-        names = preset_names() if args.conditions == "all" else [c.strip() for c in args.conditions.split(",")]
+        names = preset_names() if args.conditions == "all" else _names(args.conditions)
         bench["conditions"] = time_conditions(names, 500 if args.quick else args.condition_episodes,
                                               **_survey(args.conditions == "all"))
     bench["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

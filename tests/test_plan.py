@@ -101,8 +101,9 @@ def test_newtons_speed_settings_keep_the_plans_feasible_and_descending():
     best_start = np.min(np.asarray(jax.vmap(jax.vmap(plan.value, in_axes=(None, 0)))(pbs, starts)), axis=1)
     base = plan.PlanSpec(horizon=5)
     full = np.asarray(value(pbs, _minimised(pbs, warm, base)))
-    explicit = np.asarray(value(pbs, _minimised(pbs, warm, base._replace(line_search=plan.LINE_SEARCH, race=(0, 0)))))
-    assert np.array_equal(full, explicit)
+    # a race that keeps every start splits each start's iterations in two (3 + 7): the same plans
+    every = np.asarray(value(pbs, _minimised(pbs, warm, base._replace(race=(3, 6)))))
+    assert np.array_equal(full, every)
     for ls, race in [(3, (0, 0)), (1, (0, 0)), (10, (3, 2)), (10, (1, 1)), (3, (3, 2))]:
         spec = base._replace(line_search=ls, race=race)
         v = np.asarray(_minimised(pbs, warm, spec))

@@ -61,6 +61,10 @@ class EFETerms:
         return tuple(f.name for f in dataclasses.fields(self) if getattr(self, f.name))
 
 
+#: Newton iterations when agent.opt.steps is not given
+NEWTON_STEPS = 10
+
+
 @dataclasses.dataclass(frozen=True)
 class OptConfig:
     """The iterative optimisers of the horizon-H plan (``agent.optimizer`` newton or optax).
@@ -96,7 +100,7 @@ class OptConfig:
             raise checks.ConfigError("agent.opt.race", list(self.race), "must be [iterations every start runs, starts "
                                      "that run the rest], or [0, 0] (off)")
         if tuple(self.race) != (0, 0):
-            newton_steps = 10 if self.steps is None else self.steps
+            newton_steps = NEWTON_STEPS if self.steps is None else self.steps
             if not 0 < self.race[0] < newton_steps:
                 raise checks.ConfigError("agent.opt.race", list(self.race), f"the first entry must be an integer "
                                          f">= 1 and < agent.opt.steps ({newton_steps}), or the race [0, 0] (off)")
@@ -207,7 +211,7 @@ class AgentConfig:
 
     def plan_spec(self) -> plan.PlanSpec:
         """The planner's static settings."""
-        default = 10 if self.optimizer == "newton" else (40 if self.opt.method == "lbfgs" else 200)
+        default = NEWTON_STEPS if self.optimizer == "newton" else (40 if self.opt.method == "lbfgs" else 200)
         steps = self.opt.steps if self.opt.steps is not None else default
         return plan.PlanSpec(horizon=self.horizon, optimizer=self.optimizer, steps=steps, restarts=self.opt.restarts,
                              solver=self.nested.solver, iters=self.nested.iters, method=self.opt.method,
