@@ -101,9 +101,14 @@ def test_newtons_speed_settings_keep_the_plans_feasible_and_descending():
     best_start = np.min(np.asarray(jax.vmap(jax.vmap(plan.value, in_axes=(None, 0)))(pbs, starts)), axis=1)
     base = plan.PlanSpec(horizon=5)
     full = np.asarray(value(pbs, _minimised(pbs, warm, base)))
-    # a race that keeps every start splits each start's iterations in two (3 + 7): the same plans
-    every = np.asarray(value(pbs, _minimised(pbs, warm, base._replace(race=(3, 6)))))
-    assert np.array_equal(full, every)
+    # a race that keeps every start splits each start's iterations in two (3 + 7): the same plans, to
+    # round-off (the two programs are compiled apart, and XLA need not fuse, hence round, the Gram
+    # form's products alike in both)
+    v_full = np.asarray(_minimised(pbs, warm, base))
+    v_every = np.asarray(_minimised(pbs, warm, base._replace(race=(3, 6))))
+    every = np.asarray(value(pbs, v_every))
+    assert np.abs(v_full - v_every).max() <= 1e-7
+    assert np.all(np.abs(every - full) <= 1e-12 * np.maximum(1, np.abs(full)))
     for ls, race in [(3, (0, 0)), (1, (0, 0)), (10, (3, 2)), (10, (1, 1)), (3, (3, 2))]:
         spec = base._replace(line_search=ls, race=race)
         v = np.asarray(_minimised(pbs, warm, spec))

@@ -82,16 +82,26 @@ class Problem(NamedTuple):
 
 def _sum(x: Array, axis: int) -> Array:
     """Sum over one small static axis, left to right (no reduction kernel)."""
-    x = jnp.moveaxis(x, axis, 0)
-    acc = x[0]
-    for k in range(1, x.shape[0]):
-        acc = acc + x[k]
+    acc = jax.lax.index_in_dim(x, 0, axis, keepdims=False)  # slices, not a transpose: XLA fuses them
+    for k in range(1, x.shape[axis]):
+        acc = acc + jax.lax.index_in_dim(x, k, axis, keepdims=False)
+    return acc
+
+
+def _prod(x: Array, axis: int) -> Array:
+    """Product over one small static axis, left to right."""
+    acc = jax.lax.index_in_dim(x, 0, axis, keepdims=False)
+    for k in range(1, x.shape[axis]):
+        acc = acc * jax.lax.index_in_dim(x, k, axis, keepdims=False)
     return acc
 
 
 def _apply(M: Array, v: Array) -> Array:
     """M @ v over the last axis of M (any leading axes), written out."""
-    return _sum(M * v, -1)
+    acc = M[..., 0] * v[..., 0]
+    for k in range(1, M.shape[-1]):
+        acc = acc + M[..., k] * v[..., k]
+    return acc
 
 
 # --------------------------------------------------------------------------- the objective
@@ -101,9 +111,39 @@ def value(pb: Problem, v: Array) -> Array:
     """The objective at the plan v (P,)."""
     res = pb.d + _apply(pb.g, v)  # (K, H)
     z = pb.f + _apply(pb.F, v)  # (K, H, D)
-    q = _sum(z * z, -1)
-    per = pb.a[:, None] * res * res + pb.b[:, None] * (q + 1.0) - pb.c[:, None] * jnp.log1p(q)
-    return _sum(_sum(per, -1), 0) + _sum(pb.e * v * v, 0)
+    return _objective(pb, v, res, _sum(z * z, -1))
+
+
+def _objective(pb: Problem, v: Array, res: Array, q: Array) -> Array:
+    """The objective from the residuals res (K, H) and the quadratic forms q (K, H) at v."""
+    per = pb.a[:, None] * res * res + pb.b[:, None] * (q + 1.0)
+    if q.shape[-1] == 1:  # one step: the one-step agents' arithmetic, term by term
+        per = per - pb.c[:, None] * jnp.log1p(q)
+        return _sum(_sum(per, -1), 0) + _sum(pb.e * v * v, 0)
+    return _sum(_sum(per, -1), 0) - _sum(pb.c * log_product(q), 0) + _sum(pb.e * v * v, 0)
+
+
+LOG_CHUNK = 8  # factors multiplied before one logarithm is taken
+LOG_CAP = 2.0 ** 127  # each factor's cap: 8 capped factors stay under 2^1016, far from overflow
+
+
+def log_product(q: Array) -> Array:
+    """sum_t ln(1 + q_t) over the last axis, with one logarithm per 8 terms: ln prod_t (1 + q_t).
+
+    The planner's line search scores 11 trial plans per Newton iteration, and each scalar
+    logarithm costs about ten multiply-adds on the CPU: one per 8 steps instead of one per
+    step is most of the planner's time at H = 5 (docs/planning.md, Speed). Each factor is
+    capped at 2^127 (1.7e38) so a product of 8 cannot overflow: a cap that binds means a
+    regressor 1e19 times the prior's scale, where the variance term outweighs the log by
+    dozens of orders of magnitude.
+    """
+    n = q.shape[-1]
+    factors = jnp.minimum(1.0 + q, LOG_CAP)
+    logs = [jnp.log(_prod(factors[..., k:k + LOG_CHUNK], -1)) for k in range(0, n, LOG_CHUNK)]
+    total = logs[0]
+    for extra in logs[1:]:
+        total = total + extra
+    return total
 
 
 def hessian_parts(pb: Problem) -> tuple[Array, Array]:
@@ -224,37 +264,90 @@ def projected_gradient(pb: Problem, v: Array, grad: Array) -> Array:
 
 def first_minimum(values: Array) -> Array:
     """Index of the lowest value, the lowest index on ties; NaN counts as +inf."""
+    return lowest(values)[0]
+
+
+def lowest(values: Array, items: Array | None = None) -> tuple[Array, Array | None]:
+    """(:func:`first_minimum` of ``values`` (n,), ``items[that index]``).
+
+    A chain of n - 1 comparisons over the slices (n is small and static), not a reduction:
+    XLA then computes ``values`` in one vectorised loop and the choice in another, where a
+    reduction kernel evaluates its operand's whole expression element by element inside a
+    scalar loop. The item is carried along by selects, not gathered: its numbers are copied
+    exactly.
+    """
     values = jnp.where(jnp.isnan(values), jnp.inf, values)
-    n = values.shape[0]
-
-    def pick(a, b):
-        (va, ia), (vb, ib) = a, b
-        take_a = (va < vb) | ((va == vb) & (ia < ib))
-        return jnp.where(take_a, va, vb), jnp.where(take_a, ia, ib)
-
-    init = (jnp.asarray(jnp.inf, values.dtype), jnp.asarray(n, jnp.int32))
-    best, index = jax.lax.reduce((values, jnp.arange(n, dtype=jnp.int32)), init, pick, (0,))
-    return jnp.minimum(index, n - 1)
+    best, index = values[0], jnp.zeros((), jnp.int32)
+    item = None if items is None else items[0]
+    for k in range(1, values.shape[0]):
+        take = values[k] < best  # strictly lower: a tie keeps the earlier index
+        best, index = jnp.where(take, values[k], best), jnp.where(take, k, index)
+        if items is not None:
+            item = jnp.where(take, items[k], item)
+    return index, item
 
 
 # --------------------------------------------------------------------------- optimisers
 
 
-def newton(pb: Problem, v0: Array, steps: int, line_search: int = LINE_SEARCH) -> Array:
+class Gram(NamedTuple):
+    """The parts of a :class:`Problem` that Newton's iterations need, formed once per problem: with
+    z = f + F v, F'z = c + A v and |z|^2 = s + v'(c + F'z), so an iteration never forms z (a
+    D-vector per agent and step) and costs P^2 per agent and step instead of 2 D P."""
+
+    A: Array  # (K, H, P, P) F'F
+    c: Array  # (K, H, P) F'f
+    s: Array  # (K, H) f'f
+    fixed: Array  # (P, P) sum 2a g g' + 2 diag(e)
+
+
+def gram(pb: Problem) -> Gram:
+    ftf, fixed = hessian_parts(pb)
+    return Gram(A=ftf, c=_sum(pb.F * pb.f[..., :, None], -2), s=_sum(pb.f * pb.f, -1), fixed=fixed)
+
+
+def _gram_terms(pb: Problem, gm: Gram, v: Array) -> tuple[Array, Array, Array]:
+    """(res = d + g v (K, H), y = F'z (K, H, P), q = |z|^2 (K, H)) at v, from the Gram form."""
+    res = pb.d + _apply(pb.g, v)
+    y = gm.c + _apply(gm.A, v)
+    q = gm.s + _apply(gm.c + y, v)
+    return res, y, jnp.maximum(q, 0.0)
+
+
+def gram_value(pb: Problem, gm: Gram, v: Array) -> Array:
+    """:func:`value` from the Gram form (the same J up to rounding)."""
+    res, _, q = _gram_terms(pb, gm, v)
+    return _objective(pb, v, res, q)
+
+
+def gram_grad_hess(pb: Problem, gm: Gram, v: Array) -> tuple[Array, Array]:
+    """:func:`grad_hess` from the Gram form (the same up to rounding)."""
+    res, y, q = _gram_terms(pb, gm, v)
+    r = 1.0 + q
+    w = 2.0 * pb.b[:, None] - 2.0 * pb.c[:, None] / r
+    u = 4.0 * pb.c[:, None] / (r * r)
+    ga = 2.0 * pb.a[:, None] * res
+    grad = _sum(_sum(ga[..., None] * pb.g + w[..., None] * y, 1), 0) + 2.0 * pb.e * v
+    yy = y[..., :, None] * y[..., None, :]
+    hess = gm.fixed + _sum(_sum(w[..., None, None] * gm.A + u[..., None, None] * yy, 1), 0)
+    return grad, hess
+
+
+def newton(pb: Problem, v0: Array, steps: int, line_search: int = LINE_SEARCH, gm: Gram | None = None) -> Array:
     """``steps`` iterations of projected Newton from v0 (inside [lo, hi]).
 
     Each iteration: the variables at a bound whose gradient points outward are held (they
     take the gradient as direction, which the projection cancels); the others take the
     modified-Cholesky Newton direction of their block of the Hessian; the plans
     clip(v - s d) for s = 1, 1/2, ..., 2^-(line_search - 1) and s = 0 are scored at once and the
-    lowest J kept, so J never rises and the iterates never leave the box.
+    lowest J kept, so J never rises and the iterates never leave the box. J, its gradient and
+    Hessian come from the problem's :class:`Gram` form (``gm``, formed here if not given).
     """
     steps_sizes = jnp.asarray([2.0 ** -k for k in range(line_search)] + [0.0], v0.dtype)
-
-    parts = hessian_parts(pb)
+    gm = gram(pb) if gm is None else gm
 
     def body(_, v):
-        grad, hess = grad_hess(pb, v, parts)
+        grad, hess = gram_grad_hess(pb, gm, v)
         held = ((v <= pb.lo) & (grad > 0)) | ((v >= pb.hi) & (grad < 0))
         free = ~held
         m = jnp.where(free[:, None] & free[None, :], hess, jnp.eye(v.shape[0], dtype=v.dtype))
@@ -262,8 +355,8 @@ def newton(pb: Problem, v0: Array, steps: int, line_search: int = LINE_SEARCH) -
         direction = cho_solve(cholesky(m, floor), jnp.where(free, grad, 0.0))
         direction = jnp.where(free, direction, grad)
         trial = jnp.clip(v[None, :] - steps_sizes[:, None] * direction[None, :], pb.lo, pb.hi)
-        scores = jax.vmap(lambda t: value(pb, t))(trial)
-        return trial[first_minimum(scores)]
+        scores = jax.vmap(lambda t: gram_value(pb, gm, t))(trial)
+        return lowest(scores, trial)[1]
 
     return jax.lax.fori_loop(0, steps, body, v0)
 
@@ -346,23 +439,26 @@ def minimise(pb: Problem, warm: Array, spec: PlanSpec, lead: int = 0) -> Array:
     """
     begin = starts(pb, warm, spec.restarts)
     race, survivors = spec.race
-    if spec.optimizer == "newton" and race > 0:
-        # every start runs `race` iterations; the `survivors` with the lowest J (the lowest start on a
-        # tie) run the rest, in that order
-        early = jax.vmap(lambda s: newton(pb, s, race, spec.line_search))(begin)
-        scores = jax.vmap(lambda t: value(pb, t))(early)
-        picks = []
-        for _ in range(survivors):
-            k = first_minimum(scores)
-            picks.append(k)
-            scores = scores.at[k].set(jnp.inf)
-        ends = jax.vmap(lambda s: newton(pb, s, spec.steps - race, spec.line_search))(early[jnp.stack(picks)])
-    elif spec.optimizer == "newton":
-        ends = jax.vmap(lambda s: newton(pb, s, spec.steps, spec.line_search))(begin)
+    if spec.optimizer == "newton":
+        gm = gram(pb)  # once for all the starts
+        run = lambda s, n: newton(pb, s, n, spec.line_search, gm)  # noqa: E731
+        if race > 0:
+            # every start runs `race` iterations; the `survivors` with the lowest J (the lowest start on
+            # a tie) run the rest, in that order
+            early = jax.vmap(lambda s: run(s, race))(begin)
+            scores = jax.vmap(lambda t: gram_value(pb, gm, t))(early)
+            picks = []
+            for _ in range(survivors):
+                k = first_minimum(scores)
+                picks.append(k)
+                scores = scores.at[k].set(jnp.inf)
+            ends = jax.vmap(lambda s: run(s, spec.steps - race))(early[jnp.stack(picks)])
+        else:
+            ends = jax.vmap(lambda s: run(s, spec.steps))(begin)
     else:
         ends = jax.vmap(lambda s: optax_run(pb, s, spec))(begin)
     scores = jax.vmap(lambda t: value(pb, t))(ends)
-    v = ends[first_minimum(scores)]
+    v = lowest(scores, ends)[1]
     centred = jnp.all(pb.lo == -pb.hi)
     flip = centred & (v[lead] > 0) & (value(pb, -v) <= value(pb, v))
     v = jnp.where(flip, -v, v)
