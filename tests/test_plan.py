@@ -71,6 +71,49 @@ def test_value_gradient_and_hessian_match_numpy_and_finite_differences(rng):
         np.testing.assert_allclose(np.asarray(plan.gradient(pb, jnp.asarray(v))), grad, rtol=1e-14, atol=1e-14)
 
 
+def test_the_gram_form_gives_the_same_objective_gradient_and_hessian(rng):
+    """Newton's iterations use J, its gradient and Hessian from F'F, F'f and f'f (plan.Gram): the
+    same as the direct forms, and as the NumPy objective, to round-off."""
+    for h in (1, 3, 9):  # 9 steps: the logarithm of a product over two groups of factors
+        pb = random_problem(rng, h=h)
+        gm = plan.gram(pb)
+        for _ in range(3):
+            v = rng.uniform(-1, 1, 5)
+            ref = problem_value_numpy(pb, v)
+            assert abs(float(plan.gram_value(pb, gm, jnp.asarray(v))) - ref) <= 1e-12 * (1 + abs(ref))
+            grad, hess = plan.grad_hess(pb, jnp.asarray(v))
+            g2, h2 = plan.gram_grad_hess(pb, gm, jnp.asarray(v))
+            np.testing.assert_allclose(np.asarray(g2), np.asarray(grad), rtol=1e-11, atol=1e-11)
+            np.testing.assert_allclose(np.asarray(h2), np.asarray(hess), rtol=1e-11, atol=1e-11)
+
+
+def test_log_product_is_the_sum_of_the_logs_and_cannot_overflow(rng):
+    """sum_t ln(1 + q_t) with one logarithm per 8 factors: equal to the sum of log1p to round-off
+    over 20 orders of magnitude of q, and finite where an uncapped product of 8 would overflow."""
+    for h in (2, 5, 8, 9, 17):
+        q = 10.0 ** rng.uniform(-12, 8, (200, h))
+        ref = np.log1p(q).sum(axis=1)
+        got = np.asarray(plan.log_product(jnp.asarray(q)))
+        np.testing.assert_allclose(got, ref, rtol=4e-16 * h, atol=4e-16 * h)
+    with np.errstate(over="ignore"):
+        assert np.isinf(np.prod(np.full(8, 1e300)))
+    huge = np.asarray(plan.log_product(jnp.full((1, 8), 1e300)))
+    assert np.all(np.isfinite(huge)) and float(huge[0]) == pytest.approx(8 * 127 * np.log(2.0), rel=1e-15)
+    # the cap binds only beyond 2^127: just below it, the product of 8 is exact to rounding
+    below = np.asarray(plan.log_product(jnp.full((1, 8), 1e38)))
+    assert float(below[0]) == pytest.approx(8 * np.log1p(1e38), rel=1e-15)
+
+
+def test_the_line_search_choice_is_the_first_minimum():
+    """plan.lowest: the lowest value's index and item, the first one on ties, NaN never chosen."""
+    vals = jnp.asarray([3.0, 1.0, jnp.nan, 1.0, 2.0])
+    items = jnp.arange(5.0)[:, None] * jnp.ones((1, 2))
+    index, item = plan.lowest(vals, items)
+    assert int(index) == 1 and np.array_equal(np.asarray(item), [1.0, 1.0])
+    assert int(plan.first_minimum(jnp.asarray([jnp.nan, jnp.nan]))) == 0
+    assert int(plan.first_minimum(jnp.asarray([jnp.nan, 5.0, 4.0, 4.0]))) == 2
+
+
 def test_modified_cholesky_solves_and_makes_a_descent_direction(rng):
     a = rng.standard_normal((6, 6))
     spd = a @ a.T + 0.5 * np.eye(6)
