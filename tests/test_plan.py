@@ -459,6 +459,41 @@ def test_symmetric_state_plans_the_negative_side_with_exact_zeros():
             assert u[e, nz[0], i] < 0
 
 
+def test_the_planner_keeps_the_exact_zeros_of_the_symmetric_phase():
+    """The paper's experiment, H = 5: until an agent's first move every control is exactly 0, and that
+    move is a real one (negative, not a leftover of a few 1e-9 whose sign would pick the direction of
+    exploration by round-off: the planner once returned such leftovers in 2 of 8 episodes)."""
+    cfg = carx_jax.load_config(["agent.optimizer=newton", "agent.horizon=5", "episodes=8",
+                                "output.figures=false", "mc.keep_trajectories=8"])
+    for name, r in carx_jax.montecarlo.run(cfg).items():
+        u = np.asarray(r.kept["u"])
+        for e in range(u.shape[0]):
+            for i in range(u.shape[2]):
+                nz = np.flatnonzero(u[e, :, i] != 0.0)
+                assert nz.size, (name, e, i)
+                assert u[e, nz[0], i] < -1e-3, (name, e, i, u[e, nz[0], i])
+
+
+def test_the_symmetry_check_reads_the_problem_exactly(rng):
+    """plan.symmetric: true for g = 0 and F'f = 0 (disjoint supports) in a centred box, false as soon as
+    one cross term, one residual slope or the box breaks it; and on such problems the zero plan is
+    returned whenever no plan beats it by more than round-off."""
+    for _ in range(20):
+        pb = random_problem(rng, k=1, h=3, d=4, p=3)
+        f = pb.f.at[..., 2:].set(0.0)  # f on slots 0, 1; F on slots 2, 3: F'f = 0 exactly
+        F = pb.F.at[..., :2, :].set(0.0)
+        sym = pb._replace(g=jnp.zeros_like(pb.g), f=f, F=F, e=pb.e[:3], lo=-jnp.ones(3), hi=jnp.ones(3))
+        assert bool(plan.symmetric(sym))
+        assert not bool(plan.symmetric(sym._replace(g=sym.g.at[0, 1, 2].set(1e-300))))
+        assert not bool(plan.symmetric(sym._replace(F=sym.F.at[0, 0, 1, 0].set(1e-300))))
+        assert not bool(plan.symmetric(sym._replace(lo=sym.lo.at[0].set(-0.5))))
+        assert bool(plan.symmetric(sym._replace(g=sym.g.at[0, 1, 2].set(1.0), d=sym.d.at[0, 1].set(0.0))))
+        v = np.asarray(plan.minimise(sym, jnp.zeros(3), plan.PlanSpec(horizon=3)))
+        j_v, j_0 = float(plan.value(sym, jnp.asarray(v))), float(plan.value(sym, jnp.zeros(3)))
+        assert np.all(v == 0.0) or j_v < j_0 - 1e-12 * (1 + abs(j_v)), (v, j_v, j_0)
+        assert v[0] <= 0.0
+
+
 @pytest.mark.parametrize("override,field", [
     ("agent.horizon=0", "agent.horizon"),
     ("agent.horizon=3", "agent.optimizer"),  # the default (stationary) plans one step only

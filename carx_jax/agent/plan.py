@@ -430,12 +430,21 @@ def starts(pb: Problem, warm: Array, count: int) -> Array:
     return jnp.clip(jnp.stack(table[:count]), pb.lo, pb.hi)
 
 
+def symmetric(pb: Problem) -> Array:
+    """Whether J(-v) = J(v) holds exactly, by the problem's structure: a centred box, every residual
+    either free of v (g = 0) or zero at v = 0 (d = 0), and every F'f zero (no term of q odd in v)."""
+    odd_res = jnp.any(pb.g != 0, axis=-1) & (pb.d != 0)
+    cross = _sum(pb.F * pb.f[..., :, None], -2)  # F'f (K, H, P)
+    return jnp.all(pb.lo == -pb.hi) & ~jnp.any(odd_res) & ~jnp.any(cross != 0)
+
+
 def minimise(pb: Problem, warm: Array, spec: PlanSpec, lead: int = 0) -> Array:
     """The best plan over the restarts (lowest J, the lowest start index on ties).
 
-    While J is symmetric (every past control 0: J(-v) = J(v) with a centred box), the plan and
-    its mirror tie; the one whose lead control (variable ``lead``) is not positive is taken, the
-    rule of the one-step agents, and a lead of -0 becomes +0.
+    While J is symmetric (every past control 0: J(-v) = J(v) with a centred box, :func:`symmetric`),
+    the zero plan wins every tie within round-off, and otherwise the plan and its mirror tie: the
+    one whose lead control (variable ``lead``) is not positive is taken, the rule of the one-step
+    agents, and a lead of -0 becomes +0.
     """
     begin = starts(pb, warm, spec.restarts)
     race, survivors = spec.race
@@ -460,6 +469,13 @@ def minimise(pb: Problem, warm: Array, spec: PlanSpec, lead: int = 0) -> Array:
     scores = jax.vmap(lambda t: value(pb, t))(ends)
     v = lowest(scores, ends)[1]
     centred = jnp.all(pb.lo == -pb.hi)
+    # While J is exactly symmetric the zero plan is a stationary point, and a start that converges to
+    # it (slowly, where the minimum is degenerate) ends a few 1e-9 away with J equal to J(0) within
+    # round-off; the sign of that leftover would decide the first exploratory move. Keep the exact
+    # zeros: the zero plan wins every such tie (1e-12 relative), as the one-step agents' rule.
+    zero = jnp.zeros_like(v)
+    j_v, j_0 = value(pb, v), value(pb, zero)
+    v = jnp.where(symmetric(pb) & (j_0 <= j_v + 1e-12 * (1.0 + jnp.abs(j_v))), zero, v)
     flip = centred & (v[lead] > 0) & (value(pb, -v) <= value(pb, v))
     v = jnp.where(flip, -v, v)
     return jnp.where(v == 0.0, jnp.zeros_like(v), v)
