@@ -1,8 +1,8 @@
 hydra:
   run:
-    dir: results/horizon/0
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}
   sweep:
-    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    dir: results/horizon
     subdir: ${hydra.job.num}
   launcher:
     _target_: hydra._internal.core_plugins.basic_launcher.BasicLauncher
@@ -105,24 +105,27 @@ hydra:
       - file
     disable_existing_loggers: false
   env: {}
-  mode: RUN
+  mode: MULTIRUN
   searchpath: []
-  callbacks: {}
+  callbacks:
+    carx_jax_sweep_failures:
+      _target_: carx_jax.cli.SweepFailures
   output_subdir: .hydra
   overrides:
     hydra:
-    - hydra.run.dir=results/horizon/0
-    - hydra.mode=RUN
+    - hydra.sweep.dir=results/horizon
+    - +hydra.callbacks.carx_jax_sweep_failures._target_=carx_jax.cli.SweepFailures
+    - hydra.mode=MULTIRUN
     task:
-    - +sweep=horizon
     - agent.horizon=1
+    - +sweep=horizon
     - episodes=1000
   job:
     name: carx-jax
     chdir: false
     override_dirname: +sweep=horizon,agent.horizon=1,episodes=1000
-    id: ???
-    num: ???
+    id: '0'
+    num: 0
     config_name: config
     env_set:
       XLA_PYTHON_CLIENT_PREALLOCATE: 'false'

@@ -1,3 +1,3 @@
-- +sweep=horizon
 - agent.horizon=1
+- +sweep=horizon
 - episodes=1000
