@@ -18,7 +18,7 @@ mpc:
   process_var: 1.0e-06
   qp_iters: 16
 mc:
-  chunk_size: 1000
+  chunk_size: auto
   keep_trajectories: 16
   progress: auto
   log_every_s: 10.0
@@ -93,6 +93,10 @@ agent:
     barrier:
     - 0.01
     - 1.0e-10
+    line_search: 10
+    race:
+    - 0
+    - 0
   nested:
     solver: jacobi
     iters: 3
