@@ -20,7 +20,10 @@ The rolled-forward regressors are affine in the joint plan V (agents, H): phi = 
 (:func:`affine_regressors`, the linear part taken exactly by forward-mode differentiation of
 the rollout). With z = L^-1 phi (Lambda = L L'), m = mu' phi and q = |z|^2, every agent's J is
 a sum of squares of affine maps and of ln(1 + |affine|^2): :class:`Problem` holds those small
-matrices, and :func:`value`, :func:`grad_hess` are their closed forms.
+matrices, and :func:`value`, :func:`grad_hess` are their closed forms. Newton's iterations use
+the same closed forms on the problem's Gram form (:class:`Gram`: F'F, F'f, f'f formed once), and
+every J of more than one step takes one logarithm per 8 steps (:func:`log_product`); while J is
+exactly symmetric the zero plan wins ties (:func:`symmetric`, :func:`minimise`).
 
 Sums over the small static axes are written out (as in :mod:`carx_jax.linalg`), so an
 episode's numbers never depend on how many episodes run beside it.
