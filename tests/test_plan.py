@@ -20,9 +20,9 @@ from plan_oracle import horizon_efe, prediction
 from scipy import optimize
 
 import carx_jax
-from carx_jax import checks, controllers, plants
+from carx_jax import checks, controllers, linalg, plants
 from carx_jax.agent import belief as ng
-from carx_jax.agent import efe, plan
+from carx_jax.agent import efe, optimise, plan, problem
 from carx_jax.controllers import arx_efe
 
 SLOW = pytest.mark.slow
@@ -32,7 +32,7 @@ SLOW = pytest.mark.slow
 
 
 def random_problem(rng, k=2, h=3, d=4, p=5):
-    return plan.Problem(
+    return problem.Problem(
         d=jnp.asarray(rng.standard_normal((k, h))), g=jnp.asarray(rng.standard_normal((k, h, p))),
         f=jnp.asarray(rng.standard_normal((k, h, d))), F=jnp.asarray(rng.standard_normal((k, h, d, p))),
         a=jnp.asarray(rng.uniform(0.1, 2, k)), b=jnp.asarray(rng.uniform(0.01, 1, k)),
@@ -57,32 +57,32 @@ def test_value_gradient_and_hessian_match_numpy_and_finite_differences(rng):
     for _ in range(5):
         pb = random_problem(rng)
         v = rng.uniform(-1, 1, 5)
-        assert abs(float(plan.value(pb, jnp.asarray(v))) - problem_value_numpy(pb, v)) <= 1e-12 * (
+        assert abs(float(problem.value(pb, jnp.asarray(v))) - problem_value_numpy(pb, v)) <= 1e-12 * (
             1 + abs(problem_value_numpy(pb, v)))
-        grad, hess = (np.asarray(a) for a in plan.grad_hess(pb, jnp.asarray(v)))
+        grad, hess = (np.asarray(a) for a in problem.grad_hess(pb, jnp.asarray(v)))
         h = 1e-5
         fd_g = np.array([(problem_value_numpy(pb, v + h * e) - problem_value_numpy(pb, v - h * e)) / (2 * h)
                          for e in np.eye(5)])
         np.testing.assert_allclose(grad, fd_g, rtol=1e-7, atol=1e-7)
-        fd_h = np.array([(np.asarray(plan.grad_hess(pb, jnp.asarray(v + h * e))[0])
-                          - np.asarray(plan.grad_hess(pb, jnp.asarray(v - h * e))[0])) / (2 * h) for e in np.eye(5)])
+        fd_h = np.array([(np.asarray(problem.grad_hess(pb, jnp.asarray(v + h * e))[0])
+                          - np.asarray(problem.grad_hess(pb, jnp.asarray(v - h * e))[0])) / (2 * h) for e in np.eye(5)])
         np.testing.assert_allclose(hess, fd_h, rtol=1e-6, atol=1e-6)
         np.testing.assert_array_equal(hess, hess.T)
-        np.testing.assert_allclose(np.asarray(plan.gradient(pb, jnp.asarray(v))), grad, rtol=1e-14, atol=1e-14)
+        np.testing.assert_allclose(np.asarray(problem.gradient(pb, jnp.asarray(v))), grad, rtol=1e-14, atol=1e-14)
 
 
 def test_the_gram_form_gives_the_same_objective_gradient_and_hessian(rng):
-    """Newton's iterations use J, its gradient and Hessian from F'F, F'f and f'f (plan.Gram): the
+    """Newton's iterations use J, its gradient and Hessian from F'F, F'f and f'f (problem.Gram): the
     same as the direct forms, and as the NumPy objective, to round-off."""
     for h in (1, 3, 9):  # 9 steps: the logarithm of a product over two groups of factors
         pb = random_problem(rng, h=h)
-        gm = plan.gram(pb)
+        gm = problem.gram(pb)
         for _ in range(3):
             v = rng.uniform(-1, 1, 5)
             ref = problem_value_numpy(pb, v)
-            assert abs(float(plan.gram_value(pb, gm, jnp.asarray(v))) - ref) <= 1e-12 * (1 + abs(ref))
-            grad, hess = plan.grad_hess(pb, jnp.asarray(v))
-            g2, h2 = plan.gram_grad_hess(pb, gm, jnp.asarray(v))
+            assert abs(float(problem.gram_value(pb, gm, jnp.asarray(v))) - ref) <= 1e-12 * (1 + abs(ref))
+            grad, hess = problem.grad_hess(pb, jnp.asarray(v))
+            g2, h2 = problem.gram_grad_hess(pb, gm, jnp.asarray(v))
             np.testing.assert_allclose(np.asarray(g2), np.asarray(grad), rtol=1e-11, atol=1e-11)
             np.testing.assert_allclose(np.asarray(h2), np.asarray(hess), rtol=1e-11, atol=1e-11)
 
@@ -93,42 +93,42 @@ def test_log_product_is_the_sum_of_the_logs_and_cannot_overflow(rng):
     for h in (2, 5, 8, 9, 17):
         q = 10.0 ** rng.uniform(-12, 8, (200, h))
         ref = np.log1p(q).sum(axis=1)
-        got = np.asarray(plan.log_product(jnp.asarray(q)))
+        got = np.asarray(problem.log_product(jnp.asarray(q)))
         np.testing.assert_allclose(got, ref, rtol=4e-16 * h, atol=4e-16 * h)
     with np.errstate(over="ignore"):
         assert np.isinf(np.prod(np.full(8, 1e300)))
-    huge = np.asarray(plan.log_product(jnp.full((1, 8), 1e300)))
+    huge = np.asarray(problem.log_product(jnp.full((1, 8), 1e300)))
     assert np.all(np.isfinite(huge)) and float(huge[0]) == pytest.approx(8 * 127 * np.log(2.0), rel=1e-15)
     # the cap binds only beyond 2^127: just below it, the product of 8 is exact to rounding
-    below = np.asarray(plan.log_product(jnp.full((1, 8), 1e38)))
+    below = np.asarray(problem.log_product(jnp.full((1, 8), 1e38)))
     assert float(below[0]) == pytest.approx(8 * np.log1p(1e38), rel=1e-15)
 
 
 def test_the_line_search_choice_is_the_first_minimum():
-    """plan.lowest: the lowest value's index and item, the first one on ties, NaN never chosen."""
+    """optimise.lowest: the lowest value's index and item, the first one on ties, NaN never chosen."""
     vals = jnp.asarray([3.0, 1.0, jnp.nan, 1.0, 2.0])
     items = jnp.arange(5.0)[:, None] * jnp.ones((1, 2))
-    index, item = plan.lowest(vals, items)
+    index, item = optimise.lowest(vals, items)
     assert int(index) == 1 and np.array_equal(np.asarray(item), [1.0, 1.0])
-    assert int(plan.first_minimum(jnp.asarray([jnp.nan, jnp.nan]))) == 0
-    assert int(plan.first_minimum(jnp.asarray([jnp.nan, 5.0, 4.0, 4.0]))) == 2
+    assert int(optimise.first_minimum(jnp.asarray([jnp.nan, jnp.nan]))) == 0
+    assert int(optimise.first_minimum(jnp.asarray([jnp.nan, 5.0, 4.0, 4.0]))) == 2
 
 
 def test_modified_cholesky_solves_and_makes_a_descent_direction(rng):
     a = rng.standard_normal((6, 6))
     spd = a @ a.T + 0.5 * np.eye(6)
     b = rng.standard_normal(6)
-    np.testing.assert_allclose(np.asarray(plan.cho_solve(plan.cholesky(jnp.asarray(spd)), jnp.asarray(b))),
+    np.testing.assert_allclose(np.asarray(linalg.cho_solve(linalg.cholesky(jnp.asarray(spd)), jnp.asarray(b))),
                                np.linalg.solve(spd, b), rtol=1e-10)
     indefinite = (a + a.T) / 2
     assert np.linalg.eigvalsh(indefinite).min() < 0
-    assert np.isnan(np.asarray(plan.cho_solve(plan.cholesky(jnp.asarray(indefinite)), jnp.asarray(b)))).any()
-    d = np.asarray(plan.cho_solve(plan.cholesky(jnp.asarray(indefinite), jnp.asarray(1e-8)), jnp.asarray(b)))
+    assert np.isnan(np.asarray(linalg.cho_solve(linalg.cholesky(jnp.asarray(indefinite)), jnp.asarray(b)))).any()
+    d = np.asarray(linalg.cho_solve(linalg.cholesky(jnp.asarray(indefinite), jnp.asarray(1e-8)), jnp.asarray(b)))
     assert np.all(np.isfinite(d)) and float(d @ b) > 0  # -d descends along -grad = -b
 
 
 def _minimised(pbs, warm, spec):
-    return jax.jit(jax.vmap(lambda p, w: plan.minimise(p, w, spec)))(pbs, warm)
+    return jax.jit(jax.vmap(lambda p, w: optimise.minimise(p, w, spec)))(pbs, warm)
 
 
 def test_newtons_speed_settings_keep_the_plans_feasible_and_descending():
@@ -139,10 +139,10 @@ def test_newtons_speed_settings_keep_the_plans_feasible_and_descending():
     n, p = 200, 5
     pbs = jax.tree.map(lambda *x: jnp.stack(x), *[random_problem(rng, k=1, h=5, d=7, p=p) for _ in range(n)])
     warm = jnp.asarray(rng.uniform(-1, 1, (n, p)))
-    value = jax.jit(jax.vmap(plan.value))
-    starts = jax.vmap(lambda pb, w: plan.starts(pb, w, 6))(pbs, warm)  # (n, 6, P)
-    best_start = np.min(np.asarray(jax.vmap(jax.vmap(plan.value, in_axes=(None, 0)))(pbs, starts)), axis=1)
-    base = plan.PlanSpec(horizon=5)
+    value = jax.jit(jax.vmap(problem.value))
+    starts = jax.vmap(lambda pb, w: optimise.starts(pb, w, 6))(pbs, warm)  # (n, 6, P)
+    best_start = np.min(np.asarray(jax.vmap(jax.vmap(problem.value, in_axes=(None, 0)))(pbs, starts)), axis=1)
+    base = optimise.PlanSpec(horizon=5)
     full = np.asarray(value(pbs, _minimised(pbs, warm, base)))
     # a race that keeps every start splits each start's iterations in two (3 + 7): the same plans, to
     # round-off (the two programs are compiled apart, and XLA need not fuse, hence round, the Gram
@@ -159,8 +159,8 @@ def test_newtons_speed_settings_keep_the_plans_feasible_and_descending():
         assert np.all(np.isfinite(v)) and np.all(np.abs(v) <= 1.0), (ls, race)
         assert np.all(j <= best_start + 1e-12 * np.maximum(1, np.abs(best_start))), (ls, race)
         if race != (0, 0):  # the survivors' early plans: J no larger at the end than at the best of them
-            early = jax.vmap(jax.vmap(lambda pb, s: plan.newton(pb, s, race[0], ls), in_axes=(None, 0)))(pbs, starts)
-            j_early = np.asarray(jax.vmap(jax.vmap(plan.value, in_axes=(None, 0)))(pbs, early))
+            early = jax.vmap(jax.vmap(lambda pb, s: optimise.newton(pb, s, race[0], ls), in_axes=(None, 0)))(pbs, starts)
+            j_early = np.asarray(jax.vmap(jax.vmap(problem.value, in_axes=(None, 0)))(pbs, early))
             assert np.all(j <= j_early.min(axis=1) + 1e-12 * np.maximum(1, np.abs(j_early.min(axis=1)))), race
         # cheaper settings may stop short, never beyond the full planner's best by construction; most
         # problems reach the same J
@@ -247,7 +247,7 @@ def one_step_pair(spec):
 def test_one_step_plans_reach_the_exact_minimum(rng, optimizer, method, constraint, n_states):
     """H = 1: the iterative optimisers reach the exact one-step minimiser's J within 1e-8 relative."""
     steps = 10 if optimizer == "newton" else 400
-    spec = plan.PlanSpec(horizon=1, optimizer=optimizer, steps=steps, method=method, constraint=constraint)
+    spec = optimise.PlanSpec(horizon=1, optimizer=optimizer, steps=steps, method=method, constraint=constraint)
     cases = [one_step_case(rng) for _ in range(n_states)]
     args = [jnp.asarray(np.stack([c[k] for c in cases])) for k in range(8)]
     j_exact, u, j_plan, u_var, curv = (np.asarray(a) for a in one_step_pair(spec)(*args))
@@ -411,7 +411,7 @@ def test_gauss_seidel_reaches_a_one_way_fixed_point_in_one_iteration(rng):
     warm = jnp.asarray(rng.uniform(-1, 1, (n, h)))
     active = np.array([True, True])
     solve = lambda solver, iters: plan.solve(  # noqa: E731
-        ob, warm, plan.PlanSpec(horizon=h, solver=solver, iters=iters), active, (-1.0, 1.0), coupled=True)
+        ob, warm, optimise.PlanSpec(horizon=h, solver=solver, iters=iters), active, (-1.0, 1.0), coupled=True)
     gs1, _ = solve("gauss_seidel", 1)
     gs2, info2 = solve("gauss_seidel", 2)
     np.testing.assert_allclose(np.asarray(gs2), np.asarray(gs1), atol=1e-7)
@@ -424,7 +424,7 @@ def test_gauss_seidel_reaches_a_one_way_fixed_point_in_one_iteration(rng):
     team, _ = solve("team", 1)
 
     def summed(V):
-        return sum(float(plan.value(plan._own_problem(ob, i, V, -1.0, 1.0), V[i])) for i in range(n))
+        return sum(float(problem.value(plan._own_problem(ob, i, V, -1.0, 1.0), V[i])) for i in range(n))
 
     assert summed(team) <= summed(gs1) + 1e-9 * max(1.0, abs(summed(gs1)))
 
@@ -437,7 +437,7 @@ def test_uncoupled_agents_need_no_nested_iteration(rng):
     ob = plan.Objective(d=jnp.asarray(rng.standard_normal((n, h))), g=g, f=jnp.asarray(rng.standard_normal((n, h, d))),
                         F=F, a=jnp.ones(n), b=0.1 * jnp.ones(n), c=0.5 * jnp.ones(n), eta=1e-3 * jnp.ones(n))
     warm = jnp.zeros((n, h))
-    spec = plan.PlanSpec(horizon=h, iters=5)
+    spec = optimise.PlanSpec(horizon=h, iters=5)
     once, info = plan.solve(ob, warm, spec, np.array([True, True]), (-1.0, 1.0), coupled=False)
     many, _ = plan.solve(ob, warm, spec, np.array([True, True]), (-1.0, 1.0), coupled=True)
     np.testing.assert_allclose(np.asarray(once), np.asarray(many), atol=1e-9)
@@ -475,7 +475,7 @@ def test_the_planner_keeps_the_exact_zeros_of_the_symmetric_phase():
 
 
 def test_the_symmetry_check_reads_the_problem_exactly(rng):
-    """plan.symmetric: true for g = 0 and F'f = 0 (disjoint supports) in a centred box, false as soon as
+    """problem.symmetric: true for g = 0 and F'f = 0 (disjoint supports) in a centred box, false as soon as
     one cross term, one residual slope or the box breaks it; and on such problems the zero plan is
     returned whenever no plan beats it by more than round-off."""
     for _ in range(20):
@@ -483,13 +483,13 @@ def test_the_symmetry_check_reads_the_problem_exactly(rng):
         f = pb.f.at[..., 2:].set(0.0)  # f on slots 0, 1; F on slots 2, 3: F'f = 0 exactly
         F = pb.F.at[..., :2, :].set(0.0)
         sym = pb._replace(g=jnp.zeros_like(pb.g), f=f, F=F, e=pb.e[:3], lo=-jnp.ones(3), hi=jnp.ones(3))
-        assert bool(plan.symmetric(sym))
-        assert not bool(plan.symmetric(sym._replace(g=sym.g.at[0, 1, 2].set(1e-300))))
-        assert not bool(plan.symmetric(sym._replace(F=sym.F.at[0, 0, 1, 0].set(1e-300))))
-        assert not bool(plan.symmetric(sym._replace(lo=sym.lo.at[0].set(-0.5))))
-        assert bool(plan.symmetric(sym._replace(g=sym.g.at[0, 1, 2].set(1.0), d=sym.d.at[0, 1].set(0.0))))
-        v = np.asarray(plan.minimise(sym, jnp.zeros(3), plan.PlanSpec(horizon=3)))
-        j_v, j_0 = float(plan.value(sym, jnp.asarray(v))), float(plan.value(sym, jnp.zeros(3)))
+        assert bool(problem.symmetric(sym))
+        assert not bool(problem.symmetric(sym._replace(g=sym.g.at[0, 1, 2].set(1e-300))))
+        assert not bool(problem.symmetric(sym._replace(F=sym.F.at[0, 0, 1, 0].set(1e-300))))
+        assert not bool(problem.symmetric(sym._replace(lo=sym.lo.at[0].set(-0.5))))
+        assert bool(problem.symmetric(sym._replace(g=sym.g.at[0, 1, 2].set(1.0), d=sym.d.at[0, 1].set(0.0))))
+        v = np.asarray(optimise.minimise(sym, jnp.zeros(3), optimise.PlanSpec(horizon=3)))
+        j_v, j_0 = float(problem.value(sym, jnp.asarray(v))), float(problem.value(sym, jnp.zeros(3)))
         assert np.all(v == 0.0) or j_v < j_0 - 1e-12 * (1 + abs(j_v)), (v, j_v, j_0)
         assert v[0] <= 0.0
 

@@ -37,14 +37,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from carx_jax import agent, checks, controllers, linalg
-from carx_jax.agent import belief, memory, plan
+from carx_jax.agent import belief, memory, optimise, plan
 from carx_jax.types import Array
 
 NAME = "arx_efe"
 EFE_FORMS = ("paper", "legacy")
 COUPLINGS = ("full", "neighbours", "none")
 GRID_SEARCHES = ("full", "stationary")
-OPTIMIZERS = ("stationary", "grid", "exact") + plan.OPTIMIZERS
+OPTIMIZERS = ("stationary", "grid", "exact") + optimise.OPTIMIZERS
 ONE_STEP = ("stationary", "grid", "exact")  # the optimisers of the one-step objective (H = 1 only)
 
 
@@ -88,13 +88,13 @@ class OptConfig:
     learning_rate: float = 0.05
     constraint: str = "project"
     barrier: tuple[float, ...] = (1e-2, 1e-10)
-    line_search: int = plan.LINE_SEARCH
+    line_search: int = optimise.LINE_SEARCH
     race: tuple[int, ...] = (0, 0)
 
     def __post_init__(self):
         if self.steps is not None:
             checks.int_at_least("agent.opt.steps", self.steps, 1)
-        checks.int_between("agent.opt.restarts", self.restarts, 1, len(plan.START_NAMES))
+        checks.int_between("agent.opt.restarts", self.restarts, 1, len(optimise.START_NAMES))
         checks.int_between("agent.opt.line_search", self.line_search, 1, 30)
         if len(self.race) != 2:
             raise checks.ConfigError("agent.opt.race", list(self.race), "must be [iterations every start runs, starts "
@@ -107,9 +107,9 @@ class OptConfig:
             if not 1 <= self.race[1] <= self.restarts:
                 raise checks.ConfigError("agent.opt.race", list(self.race), f"the second entry must be an integer "
                                          f">= 1 and <= agent.opt.restarts ({self.restarts})")
-        checks.choice("agent.opt.method", self.method, plan.METHODS)
+        checks.choice("agent.opt.method", self.method, optimise.METHODS)
         checks.positive("agent.opt.learning_rate", self.learning_rate)
-        checks.choice("agent.opt.constraint", self.constraint, plan.CONSTRAINTS)
+        checks.choice("agent.opt.constraint", self.constraint, optimise.CONSTRAINTS)
         checks.length("agent.opt.barrier", self.barrier, 2, "[initial weight, final weight]")
         checks.each("agent.opt.barrier", self.barrier, checks.positive)
         if not self.barrier[1] <= self.barrier[0]:
@@ -184,8 +184,8 @@ class AgentConfig:
         checks.int_at_least("agent.horizon", self.horizon, 1)
         if self.horizon > 1 and self.optimizer in ONE_STEP:
             raise checks.ConfigError("agent.optimizer", self.optimizer, f"plans one step only; with agent.horizon = "
-                                     f"{self.horizon} use one of {', '.join(plan.OPTIMIZERS)}")
-        newton_only = {"agent.opt.line_search": self.opt.line_search != plan.LINE_SEARCH,
+                                     f"{self.horizon} use one of {', '.join(optimise.OPTIMIZERS)}")
+        newton_only = {"agent.opt.line_search": self.opt.line_search != optimise.LINE_SEARCH,
                        "agent.opt.race": tuple(self.opt.race) != (0, 0)}
         for field, changed in newton_only.items():
             if changed and self.optimizer != "newton":
@@ -207,13 +207,13 @@ class AgentConfig:
     @property
     def planning(self) -> bool:
         """Whether the agents plan with an iterative optimiser (:mod:`carx_jax.agent.plan`)."""
-        return self.optimizer in plan.OPTIMIZERS
+        return self.optimizer in optimise.OPTIMIZERS
 
-    def plan_spec(self) -> plan.PlanSpec:
+    def plan_spec(self) -> optimise.PlanSpec:
         """The planner's static settings."""
         default = NEWTON_STEPS if self.optimizer == "newton" else (40 if self.opt.method == "lbfgs" else 200)
         steps = self.opt.steps if self.opt.steps is not None else default
-        return plan.PlanSpec(horizon=self.horizon, optimizer=self.optimizer, steps=steps, restarts=self.opt.restarts,
+        return optimise.PlanSpec(horizon=self.horizon, optimizer=self.optimizer, steps=steps, restarts=self.opt.restarts,
                              solver=self.nested.solver, iters=self.nested.iters, method=self.opt.method,
                              learning_rate=self.opt.learning_rate, constraint=self.opt.constraint,
                              barrier=tuple(self.opt.barrier), line_search=self.opt.line_search,
@@ -378,9 +378,9 @@ def build(settings: AgentConfig, ctx: controllers.Context) -> controllers.Contro
         V, pinfo = plan.solve(ob, plan.shifted(state.plan), pspec, active, spec.u_limits,
                               coupled=settings.topology != "none")
         vec = V.reshape(-1)
-        x1 = x0[:, 0] + plan._apply(G[:, 0], vec)  # the regressors of the applied controls
-        z = ob.f[:, 0] + plan._apply(ob.F[:, 0], vec)
-        pred_var = beliefs.beta / (beliefs.alpha - 1.0) * (plan._sum(z * z, -1) + 1.0)
+        x1 = x0[:, 0] + linalg.apply(G[:, 0], vec)  # the regressors of the applied controls
+        z = ob.f[:, 0] + linalg.apply(ob.F[:, 0], vec)
+        pred_var = beliefs.beta / (beliefs.alpha - 1.0) * (linalg.sum_axis(z * z, -1) + 1.0)
         return V, jax.vmap(linalg.dot)(beliefs.mean, x1), pred_var, pinfo
 
     def step(params: Params, state: State, y: Array, key=None) -> tuple[State, Array, Info]:

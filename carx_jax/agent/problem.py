@@ -1,0 +1,183 @@
+"""The planning problem of one minimisation: J over a plan v in a box, its closed-form gradient
+and Hessian, and its Gram form.
+
+:func:`carx_jax.agent.plan.objective` writes every agent's horizon-H expected free energy as
+affine maps of the joint plan: each agent's residuals res = d + g v and regressor images
+z = f + F v (z = L^-1 phi, Lambda = L L'), so J is a sum of squares of affine maps and of
+ln(1 + |affine|^2). A :class:`Problem` holds the small matrices of one minimisation (one
+agent's best response, or the team's sum), and :func:`value`, :func:`grad_hess` are their
+closed forms. Newton's iterations use the same closed forms on the Gram form (:class:`Gram`:
+F'F, F'f, f'f formed once per problem), and every J of more than one step takes one logarithm
+per 8 steps (:func:`log_product`). :func:`symmetric` reads from the problem whether J(-v) = J(v)
+holds exactly (the one-step agents' symmetric phase).
+
+Sums over the small static axes are written out (:mod:`carx_jax.linalg`), so an episode's
+numbers never depend on how many episodes run beside it.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+
+from carx_jax.linalg import apply as _apply
+from carx_jax.linalg import prod_axis as _prod
+from carx_jax.linalg import sum_axis as _sum
+from carx_jax.types import Array
+
+class Problem(NamedTuple):
+    """min over v in [lo, hi]^P of sum_k sum_t [a_k res_kt^2 + b_k (1 + q_kt) - c_k ln(1 + q_kt)] + sum_p e_p v_p^2
+    with res_kt = d_kt + g_kt . v and q_kt = |f_kt + F_kt v|^2 (k: the agents whose J is summed)."""
+
+    d: Array  # (K, H)
+    g: Array  # (K, H, P)
+    f: Array  # (K, H, D)
+    F: Array  # (K, H, D, P)
+    a: Array  # (K,)
+    b: Array  # (K,)
+    c: Array  # (K,)
+    e: Array  # (P,)
+    lo: Array  # (P,)
+    hi: Array  # (P,)
+
+
+def value(pb: Problem, v: Array) -> Array:
+    """The objective at the plan v (P,)."""
+    res = pb.d + _apply(pb.g, v)  # (K, H)
+    z = pb.f + _apply(pb.F, v)  # (K, H, D)
+    return _objective(pb, v, res, _sum(z * z, -1))
+
+
+def _objective(pb: Problem, v: Array, res: Array, q: Array) -> Array:
+    """The objective from the residuals res (K, H) and the quadratic forms q (K, H) at v."""
+    per = pb.a[:, None] * res * res + pb.b[:, None] * (q + 1.0)
+    if q.shape[-1] == 1:  # one step: the one-step agents' arithmetic, term by term
+        per = per - pb.c[:, None] * jnp.log1p(q)
+        return _sum(_sum(per, -1), 0) + _sum(pb.e * v * v, 0)
+    return _sum(_sum(per, -1), 0) - _sum(pb.c * log_product(q), 0) + _sum(pb.e * v * v, 0)
+
+
+LOG_CHUNK = 8  # factors multiplied before one logarithm is taken
+LOG_CAP = 2.0 ** 127  # each factor's cap: 8 capped factors stay under 2^1016, far from overflow
+
+
+def log_product(q: Array) -> Array:
+    """sum_t ln(1 + q_t) over the last axis, with one logarithm per 8 terms: ln prod_t (1 + q_t).
+
+    The planner's line search scores 11 trial plans per Newton iteration, and each scalar
+    logarithm costs about ten multiply-adds on the CPU: one per 8 steps instead of one per
+    step is most of the planner's time at H = 5 (docs/planning.md, Speed). Each factor is
+    capped at 2^127 (1.7e38) so a product of 8 cannot overflow: a cap that binds means a
+    regressor 1e19 times the prior's scale, where the variance term outweighs the log by
+    dozens of orders of magnitude.
+    """
+    n = q.shape[-1]
+    factors = jnp.minimum(1.0 + q, LOG_CAP)
+    logs = [jnp.log(_prod(factors[..., k:k + LOG_CHUNK], -1)) for k in range(0, n, LOG_CHUNK)]
+    total = logs[0]
+    for extra in logs[1:]:
+        total = total + extra
+    return total
+
+
+def hessian_parts(pb: Problem) -> tuple[Array, Array]:
+    """The parts of the Hessian that do not move with v: (F'F per agent and step (K, H, P, P),
+    sum 2a g g' + 2 diag(e) (P, P)). An iterative method computes them once."""
+    ftf = _sum(pb.F[..., :, None] * pb.F[..., None, :], -3)
+    gg = 2.0 * pb.a[:, None, None, None] * (pb.g[..., :, None] * pb.g[..., None, :])
+    return ftf, _sum(_sum(gg, 1), 0) + 2.0 * jnp.diag(pb.e)
+
+
+def grad_hess(pb: Problem, v: Array, parts: tuple[Array, Array] | None = None) -> tuple[Array, Array]:
+    """(gradient (P,), Hessian (P, P)) of :func:`value` at v, in closed form:
+
+        grad = sum 2a res g + (2b - 2c/r) F'z + 2 e v
+        hess = sum 2a g g' + (2b - 2c/r) F'F + (4c/r^2) (F'z)(F'z)' + 2 diag(e),   r = 1 + q.
+
+    ``parts``: :func:`hessian_parts` of ``pb``, if already at hand.
+    """
+    ftf, fixed = hessian_parts(pb) if parts is None else parts
+    res, y, r = _direct_terms(pb, v)
+    grad, w = _gradient_from(pb, v, res, y, r)
+    return grad, _hessian_from(pb, y, r, w, ftf, fixed)
+
+
+def gradient(pb: Problem, v: Array) -> Array:
+    """The gradient alone (what the first-order methods use): no Hessian is formed."""
+    res, y, r = _direct_terms(pb, v)
+    return _gradient_from(pb, v, res, y, r)[0]
+
+
+def _direct_terms(pb: Problem, v: Array) -> tuple[Array, Array, Array]:
+    """(res = d + g v (K, H), y = F'z (K, H, P), r = 1 + |z|^2 (K, H)) at v, with z = f + F v formed."""
+    res = pb.d + _apply(pb.g, v)
+    z = pb.f + _apply(pb.F, v)
+    return res, _sum(pb.F * z[..., None], -2), 1.0 + _sum(z * z, -1)
+
+
+def _gradient_from(pb: Problem, v: Array, res: Array, y: Array, r: Array) -> tuple[Array, Array]:
+    """(gradient, w = 2b - 2c/r (K, H)) from the residuals, F'z and r at v (either form)."""
+    w = 2.0 * pb.b[:, None] - 2.0 * pb.c[:, None] / r
+    ga = 2.0 * pb.a[:, None] * res
+    return _sum(_sum(ga[..., None] * pb.g + w[..., None] * y, 1), 0) + 2.0 * pb.e * v, w
+
+
+def _hessian_from(pb: Problem, y: Array, r: Array, w: Array, ftf: Array, fixed: Array) -> Array:
+    """The Hessian from F'z, r and w at v and the fixed parts (F'F per agent and step, and the rest)."""
+    u = 4.0 * pb.c[:, None] / (r * r)
+    yy = y[..., :, None] * y[..., None, :]
+    return fixed + _sum(_sum(w[..., None, None] * ftf + u[..., None, None] * yy, 1), 0)
+
+
+# --------------------------------------------------------------------------- the Gram form
+
+
+class Gram(NamedTuple):
+    """The parts of a :class:`Problem` that Newton's iterations need, formed once per problem: with
+    z = f + F v, F'z = c + A v and |z|^2 = s + v'(c + F'z), so an iteration never forms z (a
+    D-vector per agent and step) and costs P^2 per agent and step instead of 2 D P."""
+
+    A: Array  # (K, H, P, P) F'F
+    c: Array  # (K, H, P) F'f
+    s: Array  # (K, H) f'f
+    fixed: Array  # (P, P) sum 2a g g' + 2 diag(e)
+
+
+def gram(pb: Problem) -> Gram:
+    ftf, fixed = hessian_parts(pb)
+    return Gram(A=ftf, c=_sum(pb.F * pb.f[..., :, None], -2), s=_sum(pb.f * pb.f, -1), fixed=fixed)
+
+
+def _gram_terms(pb: Problem, gm: Gram, v: Array) -> tuple[Array, Array, Array]:
+    """(res = d + g v (K, H), y = F'z (K, H, P), q = |z|^2 (K, H)) at v, from the Gram form."""
+    res = pb.d + _apply(pb.g, v)
+    y = gm.c + _apply(gm.A, v)
+    q = gm.s + _apply(gm.c + y, v)
+    return res, y, jnp.maximum(q, 0.0)
+
+
+def gram_value(pb: Problem, gm: Gram, v: Array) -> Array:
+    """:func:`value` from the Gram form (the same J up to rounding)."""
+    res, _, q = _gram_terms(pb, gm, v)
+    return _objective(pb, v, res, q)
+
+
+def gram_grad_hess(pb: Problem, gm: Gram, v: Array) -> tuple[Array, Array]:
+    """:func:`grad_hess` from the Gram form (the same up to rounding)."""
+    res, y, q = _gram_terms(pb, gm, v)
+    r = 1.0 + q
+    grad, w = _gradient_from(pb, v, res, y, r)
+    return grad, _hessian_from(pb, y, r, w, gm.A, gm.fixed)
+
+
+def symmetric(pb: Problem) -> Array:
+    """Whether J(-v) = J(v) holds exactly, by the problem's structure: a centred box, every residual
+    either free of v (g = 0) or zero at v = 0 (d = 0), and every F'f zero (no term of q odd in v)."""
+    odd_res = jnp.any(pb.g != 0, axis=-1) & (pb.d != 0)
+    cross = _sum(pb.F * pb.f[..., :, None], -2)  # F'f (K, H, P)
+    return jnp.all(pb.lo == -pb.hi) & ~jnp.any(odd_res) & ~jnp.any(cross != 0)
+
+
+__all__ = ["Problem", "Gram", "value", "log_product", "hessian_parts", "grad_hess", "gradient", "gram",
+           "gram_value", "gram_grad_hess", "symmetric", "LOG_CHUNK", "LOG_CAP"]
