@@ -87,6 +87,43 @@ def test_the_gram_form_gives_the_same_objective_gradient_and_hessian(rng):
             np.testing.assert_allclose(np.asarray(h2), np.asarray(hess), rtol=1e-11, atol=1e-11)
 
 
+def causal_problem(rng, h=5, d=6):
+    """One agent's own problem whose step t depends on the plan's first t + 1 controls only."""
+    pb = random_problem(rng, k=1, h=h, d=d, p=h)
+    later = np.arange(h)[None, :] > np.arange(h)[:, None]  # (t, p): control p comes after step t
+    return pb._replace(g=jnp.where(later[None], 0.0, pb.g), F=jnp.where(later[None, :, None, :], 0.0, pb.F))
+
+
+def test_causal_problems_skip_only_exact_zeros(rng):
+    """problem.causal_prefix: Newton's terms of step t use the first t + 1 controls; on a causal
+    problem J, its gradient and Hessian, and Newton's plans are the dense forms' to round-off."""
+    with pytest.raises(ValueError, match="P = 6, H = 3"):
+        problem.causal_prefix(random_problem(rng, k=1, h=3, p=6))
+    solve = jax.jit(jax.vmap(lambda pb, v, pre: optimise.newton(pb, v, 10, prefix=pre), in_axes=(0, 0, None)),
+                    static_argnums=2)
+    for h in (1, 2, 5, 9):
+        prefix = problem.causal_prefix(causal_problem(rng, h=h))
+        assert prefix == tuple(range(1, h + 1))
+        pbs = [causal_problem(rng, h=h) for _ in range(40)]
+        for pb in pbs[:3]:
+            gm = problem.gram(pb)
+            v = jnp.asarray(rng.uniform(-1, 1, h))
+            ref = float(problem.gram_value(pb, gm, v))
+            assert abs(float(problem.gram_value(pb, gm, v, prefix)) - ref) <= 1e-12 * (1 + abs(ref))
+            grad, hess = problem.gram_grad_hess(pb, gm, v)
+            g2, h2 = problem.gram_grad_hess(pb, gm, v, prefix)
+            np.testing.assert_allclose(np.asarray(g2), np.asarray(grad), rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(np.asarray(h2), np.asarray(hess), rtol=1e-12, atol=1e-12)
+        batch = jax.tree.map(lambda *x: jnp.stack(x), *pbs)
+        v0 = jnp.asarray(rng.uniform(-1, 1, (len(pbs), h)))
+        dense, skipped = np.asarray(solve(batch, v0, None)), np.asarray(solve(batch, v0, prefix))
+        j_dense = np.array([problem_value_numpy(pb, x) for pb, x in zip(pbs, dense)])
+        j_skipped = np.array([problem_value_numpy(pb, x) for pb, x in zip(pbs, skipped)])
+        # J is flat near its minimum: the plans agree to about 1e-8 (2.4e-8 over 1 200 problems, H = 2, 5, 9)
+        assert np.all(np.abs(j_skipped - j_dense) <= 1e-12 * (1 + np.abs(j_dense))), np.max(np.abs(j_skipped - j_dense))
+        assert np.all(np.abs(skipped - dense) <= 2e-7)
+
+
 def test_log_product_is_the_sum_of_the_logs_and_cannot_overflow(rng):
     """sum_t ln(1 + q_t) with one logarithm per 8 factors: equal to the sum of log1p to round-off
     over 20 orders of magnitude of q, and finite where an uncapped product of 8 would overflow."""
@@ -348,6 +385,42 @@ def test_controller_objective_matches_the_oracle(case):
         np.testing.assert_allclose(float(info.pred_mean[i]), m, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(float(info.pred_var[i]), var, rtol=1e-9, atol=1e-9)
     assert np.all(np.isfinite(np.asarray(info.grad_norm)))
+
+
+CAUSAL_CASES = {**CASES, "shared-controls-2": (2, 3, (), dict(memory_other_u=2))}
+
+
+@pytest.mark.parametrize("case", [c if c in QUICK + ("shared-controls-2",) else pytest.param(c, marks=SLOW)
+                                  for c in CAUSAL_CASES])
+def test_the_agents_own_problems_are_causal(case, monkeypatch):
+    """The controller tells the nested solver its objectives are causal (problem.causal_prefix): at
+    real closed-loop states, every agent's step t is exactly free of its controls after step t,
+    whatever the other agents' plans, the memories of the others' outputs and controls included."""
+    n, horizon, actuated, agent = CAUSAL_CASES[case]
+    cfg = _chain_config(n, horizon, steps=12, actuated=actuated, **agent)
+    seen, solve = [], plan.solve
+
+    def recording(ob, *args, **kw):
+        jax.debug.callback(lambda o: seen.append(jax.tree.map(np.asarray, o)), ob)
+        assert kw.get("causal") is True
+        return solve(ob, *args, **kw)
+
+    monkeypatch.setattr(plan, "solve", recording)
+    _states(cfg, _condition(agent), seed=5)
+    assert len(seen) == 12
+    later = np.arange(horizon)[None, :] > np.arange(horizon)[:, None]
+    rng = np.random.default_rng(5)
+    moved = 0  # g (the mean's control coefficients) is exactly 0 until the first control is not
+    for ob in seen:
+        V = jnp.asarray(rng.uniform(-1, 1, (n, horizon)))
+        for i in range(n):
+            pb = plan._own_problem(jax.tree.map(jnp.asarray, ob), i, V, -1.0, 1.0)
+            g, F = np.asarray(pb.g[0]), np.asarray(pb.F[0]).transpose(0, 2, 1)
+            moved += bool(np.any(g != 0.0))
+            assert np.all(g[later] == 0.0) and np.all(F[later] == 0.0)
+            if not actuated or actuated[i]:  # and v_t enters step t (a passive agent has no control slot)
+                assert np.all(np.any(F[np.arange(horizon), np.arange(horizon)] != 0.0, axis=-1))
+    assert moved >= 6 * (sum(actuated) if actuated else n)
 
 
 def _scipy_best(fun, n_vars, rng, starts=40):

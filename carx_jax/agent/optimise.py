@@ -74,7 +74,8 @@ def lowest(values: Array, items: Array | None = None) -> tuple[Array, Array | No
     return index, item
 
 
-def newton(pb: Problem, v0: Array, steps: int, line_search: int = LINE_SEARCH, gm: Gram | None = None) -> Array:
+def newton(pb: Problem, v0: Array, steps: int, line_search: int = LINE_SEARCH, gm: Gram | None = None,
+           prefix: tuple[int, ...] | None = None) -> Array:
     """``steps`` iterations of projected Newton from v0 (inside [lo, hi]).
 
     Each iteration: the variables at a bound whose gradient points outward are held (they
@@ -82,13 +83,14 @@ def newton(pb: Problem, v0: Array, steps: int, line_search: int = LINE_SEARCH, g
     modified-Cholesky Newton direction of their block of the Hessian; the plans
     clip(v - s d) for s = 1, 1/2, ..., 2^-(line_search - 1) and s = 0 are scored at once and the
     lowest J kept, so J never rises and the iterates never leave the box. J, its gradient and
-    Hessian come from the problem's :class:`Gram` form (``gm``, formed here if not given).
+    Hessian come from the problem's :class:`Gram` form (``gm``, formed here if not given), with the
+    exact zeros of a causal problem skipped where ``prefix`` is given (:func:`carx_jax.agent.problem.causal_prefix`).
     """
     steps_sizes = jnp.asarray([2.0 ** -k for k in range(line_search)] + [0.0], v0.dtype)
     gm = gram(pb) if gm is None else gm
 
     def body(_, v):
-        grad, hess = gram_grad_hess(pb, gm, v)
+        grad, hess = gram_grad_hess(pb, gm, v, prefix)
         held = ((v <= pb.lo) & (grad > 0)) | ((v >= pb.hi) & (grad < 0))
         free = ~held
         m = jnp.where(free[:, None] & free[None, :], hess, jnp.eye(v.shape[0], dtype=v.dtype))
@@ -96,7 +98,7 @@ def newton(pb: Problem, v0: Array, steps: int, line_search: int = LINE_SEARCH, g
         direction = cho_solve(cholesky(m, floor), jnp.where(free, grad, 0.0))
         direction = jnp.where(free, direction, grad)
         trial = jnp.clip(v[None, :] - steps_sizes[:, None] * direction[None, :], pb.lo, pb.hi)
-        scores = jax.vmap(lambda t: gram_value(pb, gm, t))(trial)
+        scores = jax.vmap(lambda t: gram_value(pb, gm, t, prefix))(trial)
         return lowest(scores, trial)[1]
 
     return jax.lax.fori_loop(0, steps, body, v0)
@@ -171,24 +173,25 @@ def starts(pb: Problem, warm: Array, count: int) -> Array:
     return jnp.clip(jnp.stack(table[:count]), pb.lo, pb.hi)
 
 
-def minimise(pb: Problem, warm: Array, spec: PlanSpec, lead: int = 0) -> Array:
+def minimise(pb: Problem, warm: Array, spec: PlanSpec, lead: int = 0, prefix: tuple[int, ...] | None = None) -> Array:
     """The best plan over the restarts (lowest J, the lowest start index on ties).
 
     While J is symmetric (every past control 0: J(-v) = J(v) with a centred box, :func:`symmetric`),
     the zero plan wins every tie within round-off, and otherwise the plan and its mirror tie: the
     one whose lead control (variable ``lead``) is not positive is taken, the rule of the one-step
-    agents, and a lead of -0 becomes +0.
+    agents, and a lead of -0 becomes +0. ``prefix``: the problem is causal
+    (:func:`carx_jax.agent.problem.causal_prefix`), and Newton skips its exact zeros.
     """
     begin = starts(pb, warm, spec.restarts)
     race, survivors = spec.race
     if spec.optimizer == "newton":
         gm = gram(pb)  # once for all the starts
-        run = lambda s, n: newton(pb, s, n, spec.line_search, gm)  # noqa: E731
+        run = lambda s, n: newton(pb, s, n, spec.line_search, gm, prefix)  # noqa: E731
         if race > 0:
             # every start runs `race` iterations; the `survivors` with the lowest J (the lowest start on
             # a tie) run the rest, in that order
             early = jax.vmap(lambda s: run(s, race))(begin)
-            scores = jax.vmap(lambda t: gram_value(pb, gm, t))(early)
+            scores = jax.vmap(lambda t: gram_value(pb, gm, t, prefix))(early)
             picks = []
             for _ in range(survivors):
                 k = first_minimum(scores)

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from carx_jax.agent.optimise import PlanSpec, minimise, projected_gradient
-from carx_jax.agent.problem import Problem, grad_hess, value
+from carx_jax.agent.problem import Problem, causal_prefix, grad_hess, value
 from carx_jax.linalg import apply as _apply
 from carx_jax.linalg import ldl_solve
 from carx_jax.linalg import sum_axis as _sum
@@ -128,8 +128,13 @@ class PlanInfo(NamedTuple):
 
 
 def solve(ob: Objective, warm: Array, spec: PlanSpec, active: np.ndarray, limits: tuple[float, float],
-          coupled: bool) -> tuple[Array, PlanInfo]:
-    """Every agent's plan (N, H) by the nested solver of ``spec``, from the warm plans (N, H)."""
+          coupled: bool, causal: bool = False) -> tuple[Array, PlanInfo]:
+    """Every agent's plan (N, H) by the nested solver of ``spec``, from the warm plans (N, H).
+
+    ``causal``: step t's regressors depend on the plans' controls up to step t only, as every
+    rolled-forward objective's do (:func:`carx_jax.agent.problem.causal_prefix`); the best responses then
+    skip the exact zeros of the later controls' columns.
+    """
     lo, hi = limits
     n, h = warm.shape
     act = jnp.asarray(active)[:, None]
@@ -140,7 +145,10 @@ def solve(ob: Objective, warm: Array, spec: PlanSpec, active: np.ndarray, limits
         lead = int(np.flatnonzero(active)[0]) * h
         prev, V = V, minimise(team_problem(ob, active, lo, hi), V.reshape(-1), spec, lead).reshape(n, h)
     else:
-        best_response = lambda i, W: minimise(_own_problem(ob, i, W, lo, hi), W[i], spec)  # noqa: E731
+        def best_response(i, W):
+            pb = _own_problem(ob, i, W, lo, hi)
+            return minimise(pb, W[i], spec, prefix=causal_prefix(pb) if causal else None)
+
         for _ in range(iters):
             prev = V
             if spec.solver == "jacobi":

@@ -149,26 +149,70 @@ def gram(pb: Problem) -> Gram:
     return Gram(A=ftf, c=_sum(pb.F * pb.f[..., :, None], -2), s=_sum(pb.f * pb.f, -1), fixed=fixed)
 
 
-def _gram_terms(pb: Problem, gm: Gram, v: Array) -> tuple[Array, Array, Array]:
-    """(res = d + g v (K, H), y = F'z (K, H, P), q = |z|^2 (K, H)) at v, from the Gram form."""
-    res = pb.d + _apply(pb.g, v)
-    y = gm.c + _apply(gm.A, v)
-    q = gm.s + _apply(gm.c + y, v)
-    return res, y, jnp.maximum(q, 0.0)
+def causal_prefix(pb: Problem) -> tuple[int, ...]:
+    """The prefix lengths of one agent's own problem (P = H): step t's regressor holds the plan's
+    controls up to v_t only (receding horizon: the other agents' predicted means and the agent's
+    own depend on earlier controls), so g_t and F_t are exactly zero beyond column t, and so are
+    F'F's rows and columns and F'f's entries. Newton's iterations skip those exact zeros
+    (``prefix``): the same sums in the same order, without the terms that add 0."""
+    h, p = pb.g.shape[-2:]
+    if p != h:
+        raise ValueError(f"the causal prefix needs one agent's own plan (P = H), got P = {p}, H = {h}")
+    return tuple(range(1, h + 1))
 
 
-def gram_value(pb: Problem, gm: Gram, v: Array) -> Array:
+def _gram_terms(pb: Problem, gm: Gram, v: Array, prefix: tuple[int, ...] | None = None
+                ) -> tuple[Array, Array | list[Array], Array]:
+    """(res = d + g v (K, H), y = F'z (K, H, P), q = |z|^2 (K, H)) at v, from the Gram form.
+
+    ``prefix`` (:func:`causal_prefix`): step t's terms use the first prefix[t] variables only, and y is
+    the list of step t's (K, prefix[t]) leading entries (the rest are exact zeros)."""
+    if prefix is None:
+        res = pb.d + _apply(pb.g, v)
+        y = gm.c + _apply(gm.A, v)
+        q = gm.s + _apply(gm.c + y, v)
+        return res, y, jnp.maximum(q, 0.0)
+    res, y, q = [], [], []
+    for t, n in enumerate(prefix):
+        vt = v[:n]
+        res.append(pb.d[:, t] + _apply(pb.g[:, t, :n], vt))
+        yt = gm.c[:, t, :n] + _apply(gm.A[:, t, :n, :n], vt)
+        y.append(yt)
+        q.append(gm.s[:, t] + _apply(gm.c[:, t, :n] + yt, vt))
+    return jnp.stack(res, -1), y, jnp.maximum(jnp.stack(q, -1), 0.0)
+
+
+def gram_value(pb: Problem, gm: Gram, v: Array, prefix: tuple[int, ...] | None = None) -> Array:
     """:func:`value` from the Gram form (the same J up to rounding)."""
-    res, _, q = _gram_terms(pb, gm, v)
+    res, _, q = _gram_terms(pb, gm, v, prefix)
     return _objective(pb, v, res, q)
 
 
-def gram_grad_hess(pb: Problem, gm: Gram, v: Array) -> tuple[Array, Array]:
+def gram_grad_hess(pb: Problem, gm: Gram, v: Array, prefix: tuple[int, ...] | None = None
+                   ) -> tuple[Array, Array]:
     """:func:`grad_hess` from the Gram form (the same up to rounding)."""
-    res, y, q = _gram_terms(pb, gm, v)
+    res, y, q = _gram_terms(pb, gm, v, prefix)
     r = 1.0 + q
-    grad, w = _gradient_from(pb, v, res, y, r)
-    return grad, _hessian_from(pb, y, r, w, gm.A, gm.fixed)
+    if prefix is None:
+        grad, w = _gradient_from(pb, v, res, y, r)
+        return grad, _hessian_from(pb, y, r, w, gm.A, gm.fixed)
+    p = v.shape[-1]
+    dense = jnp.stack([_pad(yt, p) for yt in y], 1)  # (K, H, P): the gradient's terms cost P per step
+    grad, w = _gradient_from(pb, v, res, dense, r)
+    u = 4.0 * pb.c[:, None] / (r * r)
+    acc = None  # sum over t of step t's leading block, left to right as in _hessian_from
+    for t, (n, yt) in enumerate(zip(prefix, y)):
+        term = w[:, t, None, None] * gm.A[:, t, :n, :n] + u[:, t, None, None] * (yt[..., :, None] * yt[..., None, :])
+        acc = term if acc is None else _pad(acc, n, 2) + term
+    return grad, gm.fixed + _sum(_pad(acc, p, 2), 0)
+
+
+def _pad(x: Array, n: int, axes: int = 1) -> Array:
+    """x with exact zeros appended to its last ``axes`` axes, up to length n."""
+    extra = n - x.shape[-1]
+    if extra == 0:
+        return x
+    return jnp.pad(x, [(0, 0)] * (x.ndim - axes) + [(0, extra)] * axes)
 
 
 def symmetric(pb: Problem) -> Array:
@@ -180,4 +224,4 @@ def symmetric(pb: Problem) -> Array:
 
 
 __all__ = ["Problem", "Gram", "value", "log_product", "hessian_parts", "grad_hess", "gradient", "gram",
-           "gram_value", "gram_grad_hess", "symmetric", "LOG_CHUNK", "LOG_CAP"]
+           "gram_value", "gram_grad_hess", "causal_prefix", "symmetric", "LOG_CHUNK", "LOG_CAP"]

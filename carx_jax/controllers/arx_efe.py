@@ -213,11 +213,11 @@ class AgentConfig:
         """The planner's static settings."""
         default = NEWTON_STEPS if self.optimizer == "newton" else (40 if self.opt.method == "lbfgs" else 200)
         steps = self.opt.steps if self.opt.steps is not None else default
-        return optimise.PlanSpec(horizon=self.horizon, optimizer=self.optimizer, steps=steps, restarts=self.opt.restarts,
-                             solver=self.nested.solver, iters=self.nested.iters, method=self.opt.method,
-                             learning_rate=self.opt.learning_rate, constraint=self.opt.constraint,
-                             barrier=tuple(self.opt.barrier), line_search=self.opt.line_search,
-                             race=tuple(self.opt.race))
+        return optimise.PlanSpec(horizon=self.horizon, optimizer=self.optimizer, steps=steps,
+                                 restarts=self.opt.restarts, solver=self.nested.solver, iters=self.nested.iters,
+                                 method=self.opt.method, learning_rate=self.opt.learning_rate,
+                                 constraint=self.opt.constraint, barrier=tuple(self.opt.barrier),
+                                 line_search=self.opt.line_search, race=tuple(self.opt.race))
 
     @property
     def search(self) -> str:
@@ -376,7 +376,7 @@ def build(settings: AgentConfig, ctx: controllers.Context) -> controllers.Contro
         ob = plan.objective(beliefs, x0, G, p.goal_mean, p.goal_var, jnp.broadcast_to(p.eta, p.goal_mean.shape),
                             form=settings.efe_form, terms=settings.efe_terms.names(), forward=belief.forward)
         V, pinfo = plan.solve(ob, plan.shifted(state.plan), pspec, active, spec.u_limits,
-                              coupled=settings.topology != "none")
+                              coupled=settings.topology != "none", causal=True)
         vec = V.reshape(-1)
         x1 = x0[:, 0] + linalg.apply(G[:, 0], vec)  # the regressors of the applied controls
         z = ob.f[:, 0] + linalg.apply(ob.F[:, 0], vec)
