@@ -94,34 +94,34 @@ def causal_problem(rng, h=5, d=6):
     return pb._replace(g=jnp.where(later[None], 0.0, pb.g), F=jnp.where(later[None, :, None, :], 0.0, pb.F))
 
 
-def test_causal_problems_skip_only_exact_zeros(rng):
+@pytest.mark.parametrize("h", [1, 5, pytest.param(2, marks=SLOW), pytest.param(9, marks=SLOW)])
+def test_causal_problems_skip_only_exact_zeros(rng, h):
     """problem.causal_prefix: Newton's terms of step t use the first t + 1 controls; on a causal
     problem J, its gradient and Hessian, and Newton's plans are the dense forms' to round-off."""
     with pytest.raises(ValueError, match="P = 6, H = 3"):
         problem.causal_prefix(random_problem(rng, k=1, h=3, p=6))
     solve = jax.jit(jax.vmap(lambda pb, v, pre: optimise.newton(pb, v, 10, prefix=pre), in_axes=(0, 0, None)),
                     static_argnums=2)
-    for h in (1, 2, 5, 9):
-        prefix = problem.causal_prefix(causal_problem(rng, h=h))
-        assert prefix == tuple(range(1, h + 1))
-        pbs = [causal_problem(rng, h=h) for _ in range(40)]
-        for pb in pbs[:3]:
-            gm = problem.gram(pb)
-            v = jnp.asarray(rng.uniform(-1, 1, h))
-            ref = float(problem.gram_value(pb, gm, v))
-            assert abs(float(problem.gram_value(pb, gm, v, prefix)) - ref) <= 1e-12 * (1 + abs(ref))
-            grad, hess = problem.gram_grad_hess(pb, gm, v)
-            g2, h2 = problem.gram_grad_hess(pb, gm, v, prefix)
-            np.testing.assert_allclose(np.asarray(g2), np.asarray(grad), rtol=1e-12, atol=1e-12)
-            np.testing.assert_allclose(np.asarray(h2), np.asarray(hess), rtol=1e-12, atol=1e-12)
-        batch = jax.tree.map(lambda *x: jnp.stack(x), *pbs)
-        v0 = jnp.asarray(rng.uniform(-1, 1, (len(pbs), h)))
-        dense, skipped = np.asarray(solve(batch, v0, None)), np.asarray(solve(batch, v0, prefix))
-        j_dense = np.array([problem_value_numpy(pb, x) for pb, x in zip(pbs, dense)])
-        j_skipped = np.array([problem_value_numpy(pb, x) for pb, x in zip(pbs, skipped)])
-        # J is flat near its minimum: the plans agree to about 1e-8 (2.4e-8 over 1 200 problems, H = 2, 5, 9)
-        assert np.all(np.abs(j_skipped - j_dense) <= 1e-12 * (1 + np.abs(j_dense))), np.max(np.abs(j_skipped - j_dense))
-        assert np.all(np.abs(skipped - dense) <= 2e-7)
+    prefix = problem.causal_prefix(causal_problem(rng, h=h))
+    assert prefix == tuple(range(1, h + 1))
+    pbs = [causal_problem(rng, h=h) for _ in range(40)]
+    for pb in pbs[:3]:
+        gm = problem.gram(pb)
+        v = jnp.asarray(rng.uniform(-1, 1, h))
+        ref = float(problem.gram_value(pb, gm, v))
+        assert abs(float(problem.gram_value(pb, gm, v, prefix)) - ref) <= 1e-12 * (1 + abs(ref))
+        grad, hess = problem.gram_grad_hess(pb, gm, v)
+        g2, h2 = problem.gram_grad_hess(pb, gm, v, prefix)
+        np.testing.assert_allclose(np.asarray(g2), np.asarray(grad), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(h2), np.asarray(hess), rtol=1e-12, atol=1e-12)
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *pbs)
+    v0 = jnp.asarray(rng.uniform(-1, 1, (len(pbs), h)))
+    dense, skipped = np.asarray(solve(batch, v0, None)), np.asarray(solve(batch, v0, prefix))
+    j_dense = np.array([problem_value_numpy(pb, x) for pb, x in zip(pbs, dense)])
+    j_skipped = np.array([problem_value_numpy(pb, x) for pb, x in zip(pbs, skipped)])
+    # J is flat near its minimum: the plans agree to about 1e-8 (2.4e-8 over 1 200 problems, H = 2, 5, 9)
+    assert np.all(np.abs(j_skipped - j_dense) <= 1e-12 * (1 + np.abs(j_dense))), np.max(np.abs(j_skipped - j_dense))
+    assert np.all(np.abs(skipped - dense) <= 2e-7)
 
 
 def test_log_product_is_the_sum_of_the_logs_and_cannot_overflow(rng):
@@ -196,7 +196,8 @@ def test_newtons_speed_settings_keep_the_plans_feasible_and_descending():
         assert np.all(np.isfinite(v)) and np.all(np.abs(v) <= 1.0), (ls, race)
         assert np.all(j <= best_start + 1e-12 * np.maximum(1, np.abs(best_start))), (ls, race)
         if race != (0, 0):  # the survivors' early plans: J no larger at the end than at the best of them
-            early = jax.vmap(jax.vmap(lambda pb, s: optimise.newton(pb, s, race[0], ls), in_axes=(None, 0)))(pbs, starts)
+            run = lambda pb, s: optimise.newton(pb, s, race[0], ls)  # noqa: E731
+            early = jax.vmap(jax.vmap(run, in_axes=(None, 0)))(pbs, starts)
             j_early = np.asarray(jax.vmap(jax.vmap(problem.value, in_axes=(None, 0)))(pbs, early))
             assert np.all(j <= j_early.min(axis=1) + 1e-12 * np.maximum(1, np.abs(j_early.min(axis=1)))), race
         # cheaper settings may stop short, never beyond the full planner's best by construction; most
@@ -390,8 +391,7 @@ def test_controller_objective_matches_the_oracle(case):
 CAUSAL_CASES = {**CASES, "shared-controls-2": (2, 3, (), dict(memory_other_u=2))}
 
 
-@pytest.mark.parametrize("case", [c if c in QUICK + ("shared-controls-2",) else pytest.param(c, marks=SLOW)
-                                  for c in CAUSAL_CASES])
+@pytest.mark.parametrize("case", [c if c == "coupled-2" else pytest.param(c, marks=SLOW) for c in CAUSAL_CASES])
 def test_the_agents_own_problems_are_causal(case, monkeypatch):
     """The controller tells the nested solver its objectives are causal (problem.causal_prefix): at
     real closed-loop states, every agent's step t is exactly free of its controls after step t,
