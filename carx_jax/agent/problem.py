@@ -8,8 +8,10 @@ ln(1 + |affine|^2). A :class:`Problem` holds the small matrices of one minimisat
 agent's best response, or the team's sum), and :func:`value`, :func:`grad_hess` are their
 closed forms. Newton's iterations use the same closed forms on the Gram form (:class:`Gram`:
 F'F, F'f, f'f formed once per problem), and every J of more than one step takes one logarithm
-per 8 steps (:func:`log_product`). :func:`symmetric` reads from the problem whether J(-v) = J(v)
-holds exactly (the one-step agents' symmetric phase).
+per 8 steps (:func:`log_product`). An agent's own problem is causal (step t holds the plan's
+controls up to v_t only): with its prefix (:func:`causal_prefix`) the Gram form skips the exact
+zeros of the later controls. :func:`symmetric` reads from the problem whether J(-v) = J(v) holds
+exactly (the one-step agents' symmetric phase).
 
 Sums over the small static axes are written out (:mod:`carx_jax.linalg`), so an episode's
 numbers never depend on how many episodes run beside it.
@@ -25,6 +27,7 @@ from carx_jax.linalg import apply as _apply
 from carx_jax.linalg import prod_axis as _prod
 from carx_jax.linalg import sum_axis as _sum
 from carx_jax.types import Array
+
 
 class Problem(NamedTuple):
     """min over v in [lo, hi]^P of sum_k sum_t [a_k res_kt^2 + b_k (1 + q_kt) - c_k ln(1 + q_kt)] + sum_p e_p v_p^2
