@@ -6,7 +6,7 @@ rank-one updates (no Cholesky factor, no substitutions), the mean in gain form,
 the moments read off the inverse (q0 = x0' Linv x0, w = (Linv x0)_j, p = Linv_jj),
 and the stationary cubic's rising roots in closed form (Cardano, or the
 trigonometric form for three real roots, then one Newton step) instead of
-bisection. The candidates are the engine's kind (the grid's ends and +-2 cells
+bisection. The candidates are the engine's kind (the grid's ends and +-1 cell
 around each rising root, clipped to the range; with one real root and the
 discriminant within round-off of 0, the real part of the complex pair stands in
 for a second, so that a near-double root is not missed), each distinct grid
@@ -138,19 +138,19 @@ def act(linv, mean, alpha, beta, x0, j, grid, lo, hi, centred, goal_mean, goal_v
     base = n - (n + 1) // 2
     best = math.inf
     best_key = INT32_MAX
-    a_lo = max(ca - 2, 0)
-    a_hi = min(ca + 2, n - 1)
-    for c in range(12):  # the engine's 12 candidates, each distinct grid point scored once
+    a_lo = max(ca - 1, 0)
+    a_hi = min(ca + 1, n - 1)
+    for c in range(8):  # the engine's 8 candidates, each distinct grid point scored once
         if c == 0:
             ci = 0
         elif c == 1:
             ci = n - 1
-        elif c < 7:
-            ci = ca + c - 4
+        elif c < 5:
+            ci = ca + c - 3
             if ci <= 0 or ci >= n - 1:
                 continue
         else:
-            ci = cb + c - 9
+            ci = cb + c - 6
             if not both or ci <= 0 or ci >= n - 1 or a_lo <= ci <= a_hi:
                 continue
         upper = ci if ci >= base else n - 1 - ci

@@ -174,9 +174,9 @@ def act(chol, mean, alpha, beta, x0, j, grid, lo, hi, centred, iters, goal_mean,
     cand[1] = n - 1
     centre_a = piece_centre(c0, c1, c2, c3, lo, c_lo, iters, lo, cell)
     centre_b = piece_centre(c0, c1, c2, c3, c_hi, hi, iters, lo, cell)
-    for o in range(5):
-        cand[2 + o] = min(max(centre_a + o - 2, 0), n - 1)
-        cand[7 + o] = min(max(centre_b + o - 2, 0), n - 1)
+    for o in range(3):
+        cand[2 + o] = min(max(centre_a + o - 1, 0), n - 1)
+        cand[5 + o] = min(max(centre_b + o - 1, 0), n - 1)
     # choose_candidate
     base = n - (n + 1) // 2
     best = math.inf
@@ -270,7 +270,7 @@ def episode(noise, phi, gamma, init_state, obs_std, u_min, u_max, grid, centred,
     f = np.zeros(d)
     g = np.zeros(d)
     ej = np.zeros(d)
-    cand = np.zeros(12, np.int64)
+    cand = np.zeros(8, np.int64)
     state = init_state.copy()
     nxt = np.zeros(ns)
     u = np.zeros(n_agents)

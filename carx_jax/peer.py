@@ -91,7 +91,7 @@ def problem(cfg, name: str) -> dict:
         "u_max": float(u_max),
         "grid": np.ascontiguousarray(grid, np.float64),
         "centred": u_min + u_max == 0,
-        "iters": int(np.ceil(np.log2(settings.n_grid))),
+        "iters": efe.candidate_bisections(settings.n_grid),
         "gather": np.ascontiguousarray(mem.gather_index(), np.int64),
         "features": np.ascontiguousarray(arx_efe.feature_mask(settings, n), np.bool_),
         "j": int(mem.control_index),

@@ -312,31 +312,39 @@ def _bisected(coef: tuple, a: Array, b: Array, iters: int) -> tuple[Array, Array
     return a, b, bracket, rising
 
 
+def candidate_bisections(n: int) -> int:
+    """Bisections of :func:`candidate_indices` on an n-point grid: the final bracket under half a cell."""
+    return int(np.ceil(np.log2(n))) + 1
+
+
 def candidate_indices(coef: Array, lo: Array, hi: Array, n: int, rising_only: bool = False) -> Array:
-    """Grid indices that must hold the grid argmin: the ends, and +-2 cells around each
-    real root of the cubic in [lo, hi].
+    """Grid indices that must hold the grid argmin: the ends, and the grid point nearest
+    each real root of the cubic in [lo, hi] with its two neighbours.
 
     If J(u_i) is no larger than at both neighbours, the continuous J has a local
-    minimum, hence a root of J', strictly between u_{i-1} and u_{i+1}. The roots are
+    minimum, hence a root r of J', strictly between u_{i-1} and u_{i+1}. The roots are
     bracketed on the (at most three) intervals where the cubic is monotone, split
-    at the roots of its derivative, and located by ceil(log2 n) bisections: the
-    final bracket is under (n - 1) / n cells wide, so its midpoint is within half a
-    cell of the root and within 1.5 cells of the grid minimiser, which the +-2
-    margin covers with a cell to spare for round-off in the cubic.
+    at the roots of its derivative, and located by ceil(log2 n) + 1 bisections: the
+    final bracket is under (n - 1) / (2n) cells wide, so its midpoint m is within a
+    quarter cell of r. Then |m - i| < 1.25 cells, and the grid point nearest m is
+    within 1.75 cells of u_i, hence at most one index away: the +-1 margin covers
+    the grid minimiser with a quarter cell to spare for round-off in the cubic. (One
+    bisection fewer and +-2 cells, 5 candidates per root instead of 3, cost more:
+    the candidates' J, a logarithm each, are the larger part of the search.)
 
     ``rising_only``: the caller guarantees a positive leading coefficient (the
     variance term is on: see :func:`stationary_cubic`). The cubic then rises, falls
     between its critical points and rises again, and a root on the falling piece is
     a local maximum of J (J' goes from + to -), never next to a grid minimum: only
-    the two rising pieces are searched (12 candidates instead of 17). When the cubic
+    the two rising pieces are searched (8 candidates instead of 11). When the cubic
     has no critical points the first two pieces are empty and the third is all of
     [lo, hi].
     """
     coef = tuple(coef[k] for k in range(4))  # indexed once (each index is an operation to trace)
     pieces = _monotone_pieces(coef, lo, hi)
-    iters = int(np.ceil(np.log2(n)))  # final bracket: under a cell (see above)
+    iters = candidate_bisections(n)  # final bracket: under half a cell (see above)
     cell = (hi - lo) / (n - 1)
-    offsets = jnp.arange(-2, 3, dtype=jnp.int32)
+    offsets = jnp.arange(-1, 2, dtype=jnp.int32)
     out = [jnp.asarray([0, n - 1], jnp.int32)]
     for a, b in pieces[::2] if rising_only else pieces:
         a, b, bracket, _ = _bisected(coef, a, b, iters)
