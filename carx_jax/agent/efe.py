@@ -312,6 +312,31 @@ def _bisected(coef: tuple, a: Array, b: Array, iters: int) -> tuple[Array, Array
     return a, b, bracket, rising
 
 
+def _bisected_in_loop(coef: tuple, pieces: list[tuple[Array, Array]], iters: int) -> list[tuple[Array, Array, Array]]:
+    """:func:`_bisected` of every piece at once, the steps in a ``fori_loop``: [(a, b, whether the piece
+    brackets a root)].
+
+    The same comparisons as the unrolled steps, but XLA keeps the loop out of the fusion that
+    gathers the candidates: unrolled, the ten-odd dependent steps were fused into the candidates'
+    concatenation, and the engine's step ran 4-8% slower (2 x 10 000 episodes, in-process A/B).
+    """
+    heads = []
+    for a, b in pieces:
+        f_a = _horner(coef, a)
+        heads.append((f_a * _horner(coef, b) <= 0.0, f_a <= 0.0))
+
+    def step(_, brackets):
+        out = []
+        for (a, b), (_, rising) in zip(brackets, heads):
+            mid = 0.5 * (a + b)
+            go_right = (_horner(coef, mid) <= 0.0) == rising
+            out.append((jax.lax.select(go_right, mid, a), jax.lax.select(go_right, b, mid)))
+        return tuple(out)
+
+    ends = jax.lax.fori_loop(0, iters, step, tuple(pieces))
+    return [(a, b, bracket) for (a, b), (bracket, _) in zip(ends, heads)]
+
+
 def candidate_bisections(n: int) -> int:
     """Bisections of :func:`candidate_indices` on an n-point grid: the final bracket under half a cell."""
     return int(np.ceil(np.log2(n))) + 1
@@ -346,8 +371,7 @@ def candidate_indices(coef: Array, lo: Array, hi: Array, n: int, rising_only: bo
     cell = (hi - lo) / (n - 1)
     offsets = jnp.arange(-1, 2, dtype=jnp.int32)
     out = [jnp.asarray([0, n - 1], jnp.int32)]
-    for a, b in pieces[::2] if rising_only else pieces:
-        a, b, bracket, _ = _bisected(coef, a, b, iters)
+    for a, b, bracket in _bisected_in_loop(coef, pieces[::2] if rising_only else pieces, iters):
         centre = jnp.where(bracket, jnp.round((0.5 * (a + b) - lo) / cell), 0.0).astype(jnp.int32)
         out.append(centre + offsets)
     return jnp.clip(jnp.concatenate(out), 0, n - 1)
