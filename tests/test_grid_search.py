@@ -102,3 +102,31 @@ def test_stationary_equals_full_on_episodes(efe_form, integrator):
         full, stat = (carx_jax.simulate(c) for c in cfgs)
         for f in full._fields:
             np.testing.assert_array_equal(np.asarray(getattr(full, f)), np.asarray(getattr(stat, f)), err_msg=f)
+
+
+def test_the_looped_bisection_brackets_each_root_within_half_a_cell(rng):
+    """candidate_indices bisects in a fori_loop: the same brackets as the unrolled steps of
+    _bisected, and after candidate_bisections(n) steps each is under half a grid cell wide,
+    the premise of the +-1 cell margin."""
+    n, lo, hi = 999, -1.0, 1.0
+    coef = rng.standard_normal((2000, 4)) * 10.0 ** rng.uniform(-3, 3, (2000, 1))
+    coef[:, 0] = np.abs(coef[:, 0])  # rising leading coefficient, as with the variance term on
+    iters = efe.candidate_bisections(n)
+
+    def both(c):
+        c = tuple(c[k] for k in range(4))
+        pieces = efe._monotone_pieces(c, lo, hi)[::2]
+        looped = efe._bisected_in_loop(c, pieces, iters)
+        unrolled = [efe._bisected(c, a, b, iters) for a, b in pieces]
+        return looped, unrolled
+
+    looped, unrolled = jax.jit(jax.vmap(both))(jnp.asarray(coef))
+    cell = (hi - lo) / (n - 1)
+    brackets = 0
+    for (a, b, bracket), (a2, b2, bracket2, _) in zip(looped, unrolled):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(a2))
+        np.testing.assert_array_equal(np.asarray(b), np.asarray(b2))
+        np.testing.assert_array_equal(np.asarray(bracket), np.asarray(bracket2))
+        assert np.all(np.asarray(b) - np.asarray(a) < 0.5 * cell)
+        brackets += int(np.sum(bracket))
+    assert brackets >= 1000  # the random cubics do have roots in the range
