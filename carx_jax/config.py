@@ -152,7 +152,7 @@ class ExperimentConfig:
         them in one chunk."""
         size = self.mc.chunk_size
         if size == "auto":
-            size = min(controllers.chunk_size(c.controller) for c in self.conditions)
+            size = min(controllers.chunk_size(c.controller, self.settings(c)) for c in self.conditions)
         return size
 
     @property

@@ -65,26 +65,38 @@ def test_auto_chunk_is_the_smallest_that_the_conditions_controllers_declare():
     from carx_jax.engine import runfolder
 
     assert CFG.mc.chunk_size == "auto"
-    assert controllers.chunk_size("arx_efe") == controllers.DEFAULT_CHUNK == 1000
+    # the one-step ARX-EFE agents declare 2000, the planning ones (a function of the settings) 1000
+    assert controllers.chunk_size("arx_efe") == 2000 and controllers.DEFAULT_CHUNK == 1000
+    planning = load_config(["agent.optimizer=newton", "agent.horizon=3"])
+    assert controllers.chunk_size("arx_efe", planning.settings("coupled")) == 1000
+    assert planning.chunk_episodes == 1000
     assert controllers.chunk_size("lqg") == controllers.chunk_size("pid") == 5000
     big = dataclasses.replace(CFG, episodes=12_000)
-    for conditions, size in ((["coupled", "uncoupled"], 1000), (["lqg"], 5000), (["lqg", "zero"], 5000),
-                             (["lqg", "coupled"], 1000), (["mpc"], 1000)):
+    for conditions, size in ((["coupled", "uncoupled"], 2000), (["lqg"], 5000), (["lqg", "zero"], 5000),
+                             (["lqg", "coupled"], 2000), (["mpc"], 1000), (["mpc", "coupled"], 1000)):
         cfg = dataclasses.replace(load_config([f"conditions=[{','.join(conditions)}]"]), episodes=12_000, steps=30)
         assert cfg.chunk_episodes == size, conditions
         plan = engine_plan.make_plan([cfg], vectorize=False)
         assert (plan.size, plan.n_chunks) == (size, -(-12_000 // size)), conditions
     assert with_mc(big, chunk_size=300).chunk_episodes == 300
-    # a run folder records the size auto chose: chunks of 1000 resume under auto choosing 1000, and no other
+    # a run folder records the size auto chose: chunks of 2000 resume under auto choosing 2000, and no other
     lqg = dataclasses.replace(load_config(["conditions=[lqg]"]), episodes=12_000)
-    assert runfolder.fingerprint(big) == runfolder.fingerprint(with_mc(big, chunk_size=1000))
+    assert runfolder.fingerprint(big) == runfolder.fingerprint(with_mc(big, chunk_size=2000))
+    assert runfolder.fingerprint(big) != runfolder.fingerprint(with_mc(big, chunk_size=1000))
     assert runfolder.fingerprint(lqg)["mc"]["chunk_size"] == 5000
     ran = runfolder.execution_config(lqg)["mc"]
     assert (ran["chunk_size"], ran["chunk_size_setting"]) == (5000, "auto")
     assert "chunk_size_setting" not in runfolder.execution_config(with_mc(lqg, chunk_size=700))["mc"]
-    with pytest.raises(ValueError, match=r"register\('x'\): chunk_size must be an integer >= 1 or None, not 0"):
+    with pytest.raises(ValueError, match=r"register\('x'\): chunk_size must be an integer >= 1, a function of the "
+                                         r"settings or None, not 0"):
         controllers.register("x", object, lambda s, c: None, chunk_size=0)
     assert "x" not in controllers.REGISTRY
+    controllers.register("x", dict, lambda s, c: None, chunk_size=lambda settings: 0)
+    try:
+        with pytest.raises(ValueError, match=r"controller 'x': its chunk_size function returned 0, not an integer"):
+            controllers.chunk_size("x")
+    finally:
+        del controllers.REGISTRY["x"]
 
 
 def _cli(tmp_path, *args):

@@ -72,7 +72,7 @@ class Entry(NamedTuple):
     settings: type  # frozen dataclass of the controller's settings (schema, defaults, checks)
     factory: Callable[[Any, Context], Controller]
     section: str | None  # a top-level config section holding the base settings (``agent`` for arx_efe)
-    chunk_size: int | None = None  # episodes per chunk it runs fastest in (``mc.chunk_size: auto``)
+    chunk_size: int | Callable[[Any], int] | None = None  # episodes per chunk it runs fastest in (``mc.chunk_size: auto``)
 
 
 #: Episodes per chunk under ``mc.chunk_size: auto`` for a controller that declares none (the paper
@@ -87,18 +87,25 @@ BUILTIN = ("carx_jax.controllers.arx_efe", "carx_jax.controllers.zero", "carx_ja
 
 
 def register(name: str, settings: type, factory: Callable[[Any, Context], Controller],
-             section: str | None = None, chunk_size: int | None = None) -> None:
+             section: str | None = None, chunk_size: int | Callable[[Any], int] | None = None) -> None:
     """Make a controller available to condition presets as ``controller: <name>``.
 
     ``chunk_size``: the episodes per chunk this controller runs fastest in, which a run takes
     when ``mc.chunk_size`` is ``auto`` (the smallest over its conditions); None for
-    :data:`DEFAULT_CHUNK`. A controller whose step is cheap runs faster in bigger chunks (the
-    fixed cost of each kernel of the time loop is shared by more episodes); an expensive one
-    gains nothing and needs more memory. The chunk size never changes a result.
+    :data:`DEFAULT_CHUNK`; or a function of the condition's settings that returns it (when the
+    settings change what a step costs, as planning does for ``arx_efe``). A controller whose
+    step is cheap runs faster in bigger chunks (the fixed cost of each kernel of the time loop
+    is shared by more episodes); an expensive one gains nothing and needs more memory. The
+    chunk size never changes a result.
     """
-    if chunk_size is not None and (isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1):
-        raise ValueError(f"register({name!r}): chunk_size must be an integer >= 1 or None, not {chunk_size!r}")
+    if not (chunk_size is None or callable(chunk_size) or _valid_size(chunk_size)):
+        raise ValueError(f"register({name!r}): chunk_size must be an integer >= 1, a function of the settings "
+                         f"or None, not {chunk_size!r}")
     REGISTRY[name] = Entry(settings, factory, section, chunk_size)
+
+
+def _valid_size(size) -> bool:
+    return isinstance(size, int) and not isinstance(size, bool) and size >= 1
 
 
 def _load_builtins() -> None:
@@ -129,9 +136,16 @@ def entry(name: str, where: str = "controller") -> Entry:
     return REGISTRY[name]
 
 
-def chunk_size(name: str) -> int:
-    """The episodes per chunk controller ``name`` runs in under ``mc.chunk_size: auto``."""
-    return entry(name).chunk_size or DEFAULT_CHUNK
+def chunk_size(name: str, settings: Any = None) -> int:
+    """The episodes per chunk controller ``name`` runs in under ``mc.chunk_size: auto``, with
+    ``settings`` (default: its settings' defaults) where it declares a function of them."""
+    declared = entry(name).chunk_size
+    if callable(declared):
+        size = declared(entry(name).settings() if settings is None else settings)
+        if not _valid_size(size):
+            raise ValueError(f"controller {name!r}: its chunk_size function returned {size!r}, not an integer >= 1")
+        return size
+    return declared or DEFAULT_CHUNK
 
 
 def build(name: str, settings: Any, context: Context) -> Controller:

@@ -420,4 +420,13 @@ def build(settings: AgentConfig, ctx: controllers.Context) -> controllers.Contro
                                   info={f: field for f in (PlanStepInfo if planning else Info)._fields})
 
 
-controllers.register(NAME, AgentConfig, build, section="agent")
+def _chunk_size(settings: AgentConfig) -> int:
+    """Episodes per chunk under ``mc.chunk_size: auto``: 2 000 for the one-step agents, 1 000 when
+    planning. Measured on a 2-core CPU, 2026-12-18, best of 3 rounds in one process: the paper's
+    experiment (2 x 20 000 episodes) took 2.060 s in chunks of 2 000, 2.069 s in chunks of 4 000
+    and 2.197 s in chunks of 1 000; planning (H = 3, 2 x 2 000 episodes) 29.5 s in chunks of
+    1 000 against 32.1 s in chunks of 2 000."""
+    return controllers.DEFAULT_CHUNK if settings.planning else 2000
+
+
+controllers.register(NAME, AgentConfig, build, section="agent", chunk_size=_chunk_size)
