@@ -302,14 +302,23 @@ def _monotone_pieces(coef: tuple, lo, hi) -> list[tuple[Array, Array]]:
 def _bisected(coef: tuple, a: Array, b: Array, iters: int) -> tuple[Array, Array, Array, Array]:
     """``iters`` bisections of [a, b] on a monotone piece of the cubic: (a, b, whether the piece
     brackets a root, whether the cubic rises on it)."""
-    f_a = _horner(coef, a)
-    bracket = f_a * _horner(coef, b) <= 0.0
-    rising = f_a <= 0.0
+    bracket, rising = _bracket_head(coef, a, b)
     for _ in range(iters):
-        mid = 0.5 * (a + b)
-        go_right = (_horner(coef, mid) <= 0.0) == rising
-        a, b = jax.lax.select(go_right, mid, a), jax.lax.select(go_right, b, mid)
+        a, b = _bisect_step(coef, a, b, rising)
     return a, b, bracket, rising
+
+
+def _bracket_head(coef: tuple, a: Array, b: Array) -> tuple[Array, Array]:
+    """(whether [a, b] brackets a root of the cubic, whether the cubic rises on it)."""
+    f_a = _horner(coef, a)
+    return f_a * _horner(coef, b) <= 0.0, f_a <= 0.0
+
+
+def _bisect_step(coef: tuple, a: Array, b: Array, rising: Array) -> tuple[Array, Array]:
+    """One bisection of [a, b]: the half that keeps the root."""
+    mid = 0.5 * (a + b)
+    go_right = (_horner(coef, mid) <= 0.0) == rising
+    return jax.lax.select(go_right, mid, a), jax.lax.select(go_right, b, mid)
 
 
 def _bisected_in_loop(coef: tuple, pieces: list[tuple[Array, Array]], iters: int) -> list[tuple[Array, Array, Array]]:
@@ -320,18 +329,10 @@ def _bisected_in_loop(coef: tuple, pieces: list[tuple[Array, Array]], iters: int
     gathers the candidates: unrolled, the ten-odd dependent steps were fused into the candidates'
     concatenation, and the engine's step ran 4-8% slower (2 x 10 000 episodes, in-process A/B).
     """
-    heads = []
-    for a, b in pieces:
-        f_a = _horner(coef, a)
-        heads.append((f_a * _horner(coef, b) <= 0.0, f_a <= 0.0))
+    heads = [_bracket_head(coef, a, b) for a, b in pieces]
 
     def step(_, brackets):
-        out = []
-        for (a, b), (_, rising) in zip(brackets, heads):
-            mid = 0.5 * (a + b)
-            go_right = (_horner(coef, mid) <= 0.0) == rising
-            out.append((jax.lax.select(go_right, mid, a), jax.lax.select(go_right, b, mid)))
-        return tuple(out)
+        return tuple(_bisect_step(coef, a, b, rising) for (a, b), (_, rising) in zip(brackets, heads))
 
     ends = jax.lax.fori_loop(0, iters, step, tuple(pieces))
     return [(a, b, bracket) for (a, b), (bracket, _) in zip(ends, heads)]

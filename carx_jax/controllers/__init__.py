@@ -139,9 +139,10 @@ def entry(name: str, where: str = "controller") -> Entry:
 def chunk_size(name: str, settings: Any = None) -> int:
     """The episodes per chunk controller ``name`` runs in under ``mc.chunk_size: auto``, with
     ``settings`` (default: its settings' defaults) where it declares a function of them."""
-    declared = entry(name).chunk_size
+    found = entry(name)
+    declared = found.chunk_size
     if callable(declared):
-        size = declared(entry(name).settings() if settings is None else settings)
+        size = declared(found.settings() if settings is None else settings)
         if not _valid_size(size):
             raise ValueError(f"controller {name!r}: its chunk_size function returned {size!r}, not an integer >= 1")
         return size
