@@ -65,11 +65,13 @@ def test_auto_chunk_is_the_smallest_that_the_conditions_controllers_declare():
     from carx_jax.engine import runfolder
 
     assert CFG.mc.chunk_size == "auto"
-    # the one-step ARX-EFE agents declare 2000, the planning ones (a function of the settings) 1000
+    # the one-step ARX-EFE agents declare 2000, the planning ones (a function of the settings) 1000 up to
+    # H = 2 and 250 beyond
     assert controllers.chunk_size("arx_efe") == 2000 and controllers.DEFAULT_CHUNK == 1000
-    planning = load_config(["agent.optimizer=newton", "agent.horizon=3"])
-    assert controllers.chunk_size("arx_efe", planning.settings("coupled")) == 1000
-    assert planning.chunk_episodes == 1000
+    for horizon, size in ((1, 1000), (2, 1000), (3, 250), (10, 250)):
+        planning = load_config(["agent.optimizer=newton", f"agent.horizon={horizon}"])
+        assert controllers.chunk_size("arx_efe", planning.settings("coupled")) == size, horizon
+        assert planning.chunk_episodes == size, horizon
     assert controllers.chunk_size("lqg") == controllers.chunk_size("pid") == 5000
     big = dataclasses.replace(CFG, episodes=12_000)
     for conditions, size in ((["coupled", "uncoupled"], 2000), (["lqg"], 5000), (["lqg", "zero"], 5000),

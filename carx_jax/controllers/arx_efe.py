@@ -421,12 +421,18 @@ def build(settings: AgentConfig, ctx: controllers.Context) -> controllers.Contro
 
 
 def _chunk_size(settings: AgentConfig) -> int:
-    """Episodes per chunk under ``mc.chunk_size: auto``: 2 000 for the one-step agents, 1 000 when
-    planning. Measured on a 2-core CPU, 2026-12-18, best of 3 rounds in one process: the paper's
-    experiment (2 x 20 000 episodes) took 2.060 s in chunks of 2 000, 2.069 s in chunks of 4 000
-    and 2.197 s in chunks of 1 000; planning (H = 3, 2 x 2 000 episodes) 29.5 s in chunks of
-    1 000 against 32.1 s in chunks of 2 000."""
-    return controllers.DEFAULT_CHUNK if settings.planning else 2000
+    """Episodes per chunk under ``mc.chunk_size: auto``: 2 000 for the one-step agents; when planning,
+    1 000 up to H = 2 and 250 from H = 3 on (a longer plan's Newton iterations work on more numbers per
+    episode, and smaller chunks keep them in the cache). Measured on a 2-core CPU, 2026-12-18, best
+    warm call of each chunk size, the sizes alternating in one process: the paper's experiment
+    (2 x 20 000 episodes) 2.060 s in chunks of 2 000, 2.069 s in chunks of 4 000, 2.197 s in chunks
+    of 1 000; Newton with Jacobi x 3 (2 x 1 000 episodes; 2 x 2 000 at H = 1): H = 1 9.71 s in chunks
+    of 1 000 and 9.84 s in chunks of 250; H = 3 13.8-14.2 s in chunks of 250, 14.3 s of 500 and
+    14.2-14.5 s of 1 000; H = 5 32.5-33.1 s in chunks of 250, 33.0 s of 125, 34.4-35.1 s of 500 and
+    36.4-37.7 s of 1 000."""
+    if not settings.planning:
+        return 2000
+    return controllers.DEFAULT_CHUNK if settings.horizon <= 2 else 250
 
 
 controllers.register(NAME, AgentConfig, build, section="agent", chunk_size=_chunk_size)
