@@ -56,7 +56,7 @@ def problem(cfg, name: str) -> dict:
     import jax
 
     from carx_jax import controllers, plants
-    from carx_jax.agent import belief, efe
+    from carx_jax.agent import belief, efe, roots
     from carx_jax.controllers import arx_efe
 
     if cfg.dtype != "float64":
@@ -91,7 +91,7 @@ def problem(cfg, name: str) -> dict:
         "u_max": float(u_max),
         "grid": np.ascontiguousarray(grid, np.float64),
         "centred": u_min + u_max == 0,
-        "iters": efe.candidate_bisections(settings.n_grid),
+        "iters": roots.candidate_bisections(settings.n_grid),
         "gather": np.ascontiguousarray(mem.gather_index(), np.int64),
         "features": np.ascontiguousarray(arx_efe.feature_mask(settings, n), np.bool_),
         "j": int(mem.control_index),

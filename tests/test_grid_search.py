@@ -9,7 +9,7 @@ from conftest import belief_from
 import pytest
 
 import carx_jax
-from carx_jax.agent import efe
+from carx_jax.agent import efe, roots
 
 
 def random_states(rng, n, d, j, zero_u_block):
@@ -111,13 +111,13 @@ def test_the_looped_bisection_brackets_each_root_within_half_a_cell(rng):
     n, lo, hi = 999, -1.0, 1.0
     coef = rng.standard_normal((2000, 4)) * 10.0 ** rng.uniform(-3, 3, (2000, 1))
     coef[:, 0] = np.abs(coef[:, 0])  # rising leading coefficient, as with the variance term on
-    iters = efe.candidate_bisections(n)
+    iters = roots.candidate_bisections(n)
 
     def both(c):
         c = tuple(c[k] for k in range(4))
-        pieces = efe._monotone_pieces(c, lo, hi)[::2]
-        looped = efe._bisected_in_loop(c, pieces, iters)
-        unrolled = [efe._bisected(c, a, b, iters) for a, b in pieces]
+        pieces = roots._monotone_pieces(c, lo, hi)[::2]
+        looped = roots._bisected_in_loop(c, pieces, iters)
+        unrolled = [roots._bisected(c, a, b, iters) for a, b in pieces]
         return looped, unrolled
 
     looped, unrolled = jax.jit(jax.vmap(both))(jnp.asarray(coef))
