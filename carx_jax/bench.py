@@ -351,6 +351,12 @@ def main(argv=None) -> int:
                         help="only time the one-step optimisers (stationary, exact, grid) on the paper's experiment")
     parser.add_argument("--horizon", action="store_true",
                         help="only time planning H steps ahead (H = 1, 2, 3, 5, 10; newton, the nested solvers, optax)")
+    parser.add_argument("--horizon-target", action="store_true",
+                        help="only run issue 10's target work in a new process: H = 5 newton, jacobi x 3, "
+                             "10 000 episodes per condition (or --target-episodes), compilation included; "
+                             "writes horizon_target.json")
+    parser.add_argument("--target-episodes", type=int, default=None,
+                        help="episodes per condition of --horizon-target (default 10000, the target's)")
     parser.add_argument("--kernels", metavar="NAMES", default=None,
                         help="only trace a warm run of each named condition preset (comma separated; name@N: chunks "
                              "of N) and rank its kernels with the source lines behind them (writes kernels.json)")
@@ -378,6 +384,15 @@ def main(argv=None) -> int:
         from carx_jax import bench_peer
 
         bench_peer.peer_bench(500 if args.quick else args.peer_episodes, pathlib.Path(args.out))
+        return 0
+    if args.horizon_target:
+        from carx_jax import bench_variants
+
+        episodes = args.target_episodes if args.target_episodes is not None else (
+            200 if args.quick else bench_variants.TARGET_EPISODES)
+        if episodes < 1:
+            parser.error(f"--target-episodes: {episodes} is not an integer >= 1")
+        bench_variants.run_target(episodes, pathlib.Path(args.out))
         return 0
     if args.plants or args.optimizers or args.horizon:
         from carx_jax import bench_variants

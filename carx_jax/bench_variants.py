@@ -1,5 +1,5 @@
-"""``carx-jax-bench --plants``, ``--optimizers`` and ``--horizon``: the engine's speed on each plant, with
-each one-step optimiser, and planning H steps ahead.
+"""``carx-jax-bench --plants``, ``--optimizers``, ``--horizon`` and ``--horizon-target``: the engine's speed
+on each plant, with each one-step optimiser, planning H steps ahead, and issue 10's target case.
 
 Each case is a config composed as the command line composes it (``carx_jax.load_config``), run
 twice in this process (the first call compiles, the second is warm) with the episodes per
@@ -57,6 +57,8 @@ HORIZONS = (
 #: the case of issue 10's speed target (20 000 episodes in under 60 s, compilation included): also
 #: timed in a new process
 HORIZON_TARGET = "H = 5, newton, jacobi x 3"
+TARGET_EPISODES = 10_000  # per condition: the target's 20 000 episodes
+TARGET_SECONDS = 60.0
 
 
 def _config(overrides: list[str], episodes: int):
@@ -96,6 +98,33 @@ def time_case(label: str, overrides: list[str], episodes: int, cold: bool) -> di
           f"({row['episode_steps_per_s'] / 1e6:.2f} M episode-steps/s)"
           + (f", new process {row['new_process_s']:.1f} s" if cold else ""), flush=True)
     return row
+
+
+def run_target(episodes: int, out: pathlib.Path) -> dict:
+    """Issue 10's target work, once, in a new process (import and compilation included, the
+    compilation cache off): H = 5 Newton with Jacobi x 3, ``episodes`` per condition. Writes
+    ``horizon_target.json``."""
+    overrides = dict(HORIZONS)[HORIZON_TARGET]
+    cfg = _config(overrides, episodes)  # composed here too: a bad override fails before the long run
+    n = episodes * len(cfg.conditions)
+    print(f"carx-jax-bench --horizon-target on {jax.devices()[0]} ({os.cpu_count()} cores): {HORIZON_TARGET}, "
+          f"{n} episodes in a new process (carx-jax {' '.join(overrides)} episodes={episodes} "
+          "output.figures=false mc.compile_cache=off)", flush=True)
+    seconds = new_process(list(overrides), episodes)
+    row = {"case": HORIZON_TARGET, "overrides": overrides, "conditions": list(cfg.condition_names),
+           "steps": cfg.steps, "episodes_per_condition": episodes, "new_process_s": seconds,
+           "episodes_per_s": n / seconds, "target_s": TARGET_SECONDS if episodes == TARGET_EPISODES else None}
+    if row["target_s"] is None:
+        verdict = f"(the target is for {TARGET_EPISODES} episodes per condition)"
+    else:
+        verdict = (f"target under {TARGET_SECONDS:.0f} s: "
+                   + ("met" if seconds < TARGET_SECONDS else f"not met, {seconds / TARGET_SECONDS:.1f}x over"))
+    print(f"  {n} episodes in {seconds:.1f} s, {n / seconds:,.0f} episodes/s; {verdict}", flush=True)
+    result = {"device": str(jax.devices()[0]), "cpu_count": os.cpu_count(), "devices": len(jax.devices()),
+              "jax": jax.__version__, "horizon_target": row}
+    io.write_json(out / "horizon_target.json", json.loads(json.dumps(result)))
+    print(f"wrote {out / 'horizon_target.json'}")
+    return result
 
 
 def run(kind: str, episodes: int, out: pathlib.Path) -> dict:

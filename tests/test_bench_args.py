@@ -29,3 +29,27 @@ def test_a_survey_times_planning_presets_on_fewer_episodes(monkeypatch, capsys):
     timed.clear()
     bench.time_conditions(["planning"], 20_000)
     assert timed == [20_000]
+
+
+def test_the_horizon_target_runs_issue_10s_case_in_a_new_process(monkeypatch, tmp_path, capsys):
+    """``--horizon-target``: H = 5 Newton with Jacobi x 3, 10 000 episodes per condition, once in a new
+    process (stubbed here: nothing is timed), judged against 60 s and written to horizon_target.json."""
+    import json
+
+    from carx_jax import bench_variants
+
+    runs = []
+    monkeypatch.setattr(bench, "split_host_devices", lambda: None)  # leave this process's XLA_FLAGS alone
+    monkeypatch.setattr(bench_variants, "new_process", lambda over, n: runs.append((over, n)) or 359.0)
+    assert bench.main(["--horizon-target", "--out", str(tmp_path)]) == 0
+    assert runs == [(["agent.optimizer=newton", "agent.horizon=5"], 10_000)]
+    row = json.loads((tmp_path / "horizon_target.json").read_text())["horizon_target"]
+    assert row["conditions"] == ["coupled", "uncoupled"] and row["target_s"] == 60.0
+    assert row["episodes_per_s"] == 20_000 / 359.0
+    assert "not met, 6.0x over" in capsys.readouterr().out
+    monkeypatch.setattr(bench_variants, "new_process", lambda over, n: runs.append((over, n)) or 1.0)
+    bench.main(["--horizon-target", "--target-episodes", "50", "--out", str(tmp_path)])
+    assert runs[-1][1] == 50 and "the target is for 10000 episodes" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        bench.main(["--horizon-target", "--target-episodes", "0", "--out", str(tmp_path)])
+    assert "--target-episodes: 0 is not an integer >= 1" in capsys.readouterr().err
