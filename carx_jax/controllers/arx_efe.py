@@ -429,7 +429,7 @@ def _chunk_size(settings: AgentConfig) -> int:
     of 1 000; Newton with Jacobi x 3 (2 x 1 000 episodes; 2 x 2 000 at H = 1): H = 1 9.71 s in chunks
     of 1 000 and 9.84 s in chunks of 250; H = 3 13.8-14.2 s in chunks of 250, 14.3 s of 500 and
     14.2-14.5 s of 1 000; H = 5 32.5-33.1 s in chunks of 250, 33.0 s of 125, 34.4-35.1 s of 500 and
-    36.4-37.7 s of 1 000."""
+    36.4-37.7 s of 1 000; H = 10 (2 x 500 episodes) 88.0 s in chunks of 250, 94.0 s of 500."""
     if not settings.planning:
         return 2000
     return controllers.DEFAULT_CHUNK if settings.horizon <= 2 else 250
