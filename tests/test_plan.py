@@ -168,42 +168,55 @@ def _minimised(pbs, warm, spec):
     return jax.jit(jax.vmap(lambda p, w: optimise.minimise(p, w, spec)))(pbs, warm)
 
 
-def test_newtons_speed_settings_keep_the_plans_feasible_and_descending():
-    """``agent.opt.line_search`` and ``agent.opt.race`` (issue 10's speed, opt-in): on random problems the
-    plans stay in the box and finite, never end above the best start (Newton's scored line search keeps
-    s = 0), a race never ends above the starts it keeps, and the default settings are the planner's own."""
+@pytest.fixture(scope="module")
+def speed_case():
+    """200 random problems (H = 5, D = 7), their warm plans, the 6 starts, the best start's J, and the
+    default planner's plans and J."""
     rng = np.random.default_rng(7)
     n, p = 200, 5
     pbs = jax.tree.map(lambda *x: jnp.stack(x), *[random_problem(rng, k=1, h=5, d=7, p=p) for _ in range(n)])
     warm = jnp.asarray(rng.uniform(-1, 1, (n, p)))
-    value = jax.jit(jax.vmap(problem.value))
     starts = jax.vmap(lambda pb, w: optimise.starts(pb, w, 6))(pbs, warm)  # (n, 6, P)
     best_start = np.min(np.asarray(jax.vmap(jax.vmap(problem.value, in_axes=(None, 0)))(pbs, starts)), axis=1)
     base = optimise.PlanSpec(horizon=5)
-    full = np.asarray(value(pbs, _minimised(pbs, warm, base)))
-    # a race that keeps every start splits each start's iterations in two (3 + 7): the same plans, to
-    # round-off (the two programs are compiled apart, and XLA need not fuse, hence round, the Gram
-    # form's products alike in both)
     v_full = np.asarray(_minimised(pbs, warm, base))
+    full = np.asarray(jax.jit(jax.vmap(problem.value))(pbs, v_full))
+    return pbs, warm, starts, best_start, base, v_full, full
+
+
+def test_a_race_that_keeps_every_start_gives_the_full_planners_plans(speed_case):
+    """``agent.opt.race`` [3, 6] with 6 starts splits each start's iterations in two (3 + 7): the same
+    plans as the default, to round-off (the two programs are compiled apart, and XLA need not fuse,
+    hence round, the Gram form's products alike in both)."""
+    pbs, warm, _, _, base, v_full, full = speed_case
     v_every = np.asarray(_minimised(pbs, warm, base._replace(race=(3, 6))))
-    every = np.asarray(value(pbs, v_every))
+    every = np.asarray(jax.jit(jax.vmap(problem.value))(pbs, v_every))
     assert np.abs(v_full - v_every).max() <= 1e-7
     assert np.all(np.abs(every - full) <= 1e-12 * np.maximum(1, np.abs(full)))
-    for ls, race in [(3, (0, 0)), (1, (0, 0)), (10, (3, 2)), (10, (1, 1)), (3, (3, 2))]:
-        spec = base._replace(line_search=ls, race=race)
-        v = np.asarray(_minimised(pbs, warm, spec))
-        j = np.asarray(value(pbs, v))
-        assert np.all(np.isfinite(v)) and np.all(np.abs(v) <= 1.0), (ls, race)
-        assert np.all(j <= best_start + 1e-12 * np.maximum(1, np.abs(best_start))), (ls, race)
-        if race != (0, 0):  # the survivors' early plans: J no larger at the end than at the best of them
-            run = lambda pb, s: optimise.newton(pb, s, race[0], ls)  # noqa: E731
-            early = jax.vmap(jax.vmap(run, in_axes=(None, 0)))(pbs, starts)
-            j_early = np.asarray(jax.vmap(jax.vmap(problem.value, in_axes=(None, 0)))(pbs, early))
-            assert np.all(j <= j_early.min(axis=1) + 1e-12 * np.maximum(1, np.abs(j_early.min(axis=1)))), race
-        # cheaper settings may stop short, never beyond the full planner's best by construction; most
-        # problems reach the same J
-        close = np.abs(j - full) <= 1e-9 * np.maximum(1, np.abs(full))
-        assert close.mean() >= 0.9, (ls, race, close.mean())
+
+
+@pytest.mark.parametrize("ls,race", [(10, (3, 2)), pytest.param(3, (0, 0), marks=SLOW),
+                                     pytest.param(1, (0, 0), marks=SLOW), pytest.param(10, (1, 1), marks=SLOW),
+                                     pytest.param(3, (3, 2), marks=SLOW)])
+def test_newtons_speed_settings_keep_the_plans_feasible_and_descending(speed_case, ls, race):
+    """``agent.opt.line_search`` and ``agent.opt.race`` (issue 10's speed, opt-in): on random problems the
+    plans stay in the box and finite, never end above the best start (Newton's scored line search keeps
+    s = 0), a race never ends above the starts it keeps, and most problems reach the default's J."""
+    pbs, warm, starts, best_start, base, _, full = speed_case
+    spec = base._replace(line_search=ls, race=race)
+    v = np.asarray(_minimised(pbs, warm, spec))
+    j = np.asarray(jax.jit(jax.vmap(problem.value))(pbs, v))
+    assert np.all(np.isfinite(v)) and np.all(np.abs(v) <= 1.0)
+    assert np.all(j <= best_start + 1e-12 * np.maximum(1, np.abs(best_start)))
+    if race != (0, 0):  # the survivors' early plans: J no larger at the end than at the best of them
+        run = lambda pb, s: optimise.newton(pb, s, race[0], ls)  # noqa: E731
+        early = jax.vmap(jax.vmap(run, in_axes=(None, 0)))(pbs, starts)
+        j_early = np.asarray(jax.vmap(jax.vmap(problem.value, in_axes=(None, 0)))(pbs, early))
+        assert np.all(j <= j_early.min(axis=1) + 1e-12 * np.maximum(1, np.abs(j_early.min(axis=1))))
+    # cheaper settings may stop short, never beyond the full planner's best by construction; most
+    # problems reach the same J
+    close = np.abs(j - full) <= 1e-9 * np.maximum(1, np.abs(full))
+    assert close.mean() >= 0.9, close.mean()
 
 
 @pytest.mark.parametrize("overrides,field,words", [
