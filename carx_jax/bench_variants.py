@@ -100,6 +100,12 @@ def time_case(label: str, overrides: list[str], episodes: int, cold: bool) -> di
     return row
 
 
+def _machine() -> dict:
+    """What every file of these benchmarks says of the machine it ran on."""
+    return {"device": str(jax.devices()[0]), "cpu_count": os.cpu_count(), "devices": len(jax.devices()),
+            "jax": jax.__version__}
+
+
 def run_target(episodes: int, out: pathlib.Path) -> dict:
     """Issue 10's target work, once, in a new process (import and compilation included, the
     compilation cache off): H = 5 Newton with Jacobi x 3, ``episodes`` per condition. Writes
@@ -120,8 +126,7 @@ def run_target(episodes: int, out: pathlib.Path) -> dict:
         verdict = (f"target under {TARGET_SECONDS:.0f} s: "
                    + ("met" if seconds < TARGET_SECONDS else f"not met, {seconds / TARGET_SECONDS:.1f}x over"))
     print(f"  {n} episodes in {seconds:.1f} s, {n / seconds:,.0f} episodes/s; {verdict}", flush=True)
-    result = {"device": str(jax.devices()[0]), "cpu_count": os.cpu_count(), "devices": len(jax.devices()),
-              "jax": jax.__version__, "horizon_target": row}
+    result = {**_machine(), "horizon_target": row}
     io.write_json(out / "horizon_target.json", json.loads(json.dumps(result)))
     print(f"wrote {out / 'horizon_target.json'}")
     return result
@@ -137,8 +142,7 @@ def run(kind: str, episodes: int, out: pathlib.Path) -> dict:
         base = rows[0]["episodes_per_s"]
         for r in rows:
             r["throughput_vs_stationary"] = r["episodes_per_s"] / base
-    result = {"device": str(jax.devices()[0]), "cpu_count": os.cpu_count(), "devices": len(jax.devices()),
-              "jax": jax.__version__, kind: rows}
+    result = {**_machine(), kind: rows}
     io.write_json(out / f"{kind}.json", json.loads(json.dumps(result)))
     print(f"wrote {out / f'{kind}.json'}")
     return result

@@ -423,13 +423,8 @@ def build(settings: AgentConfig, ctx: controllers.Context) -> controllers.Contro
 def _chunk_size(settings: AgentConfig) -> int:
     """Episodes per chunk under ``mc.chunk_size: auto``: 2 000 for the one-step agents; when planning,
     1 000 up to H = 2 and 250 from H = 3 on (a longer plan's Newton iterations work on more numbers per
-    episode, and smaller chunks keep them in the cache). Measured on a 2-core CPU, 2026-12-18, best
-    warm call of each chunk size, the sizes alternating in one process: the paper's experiment
-    (2 x 20 000 episodes) 2.060 s in chunks of 2 000, 2.069 s in chunks of 4 000, 2.197 s in chunks
-    of 1 000; Newton with Jacobi x 3 (2 x 1 000 episodes; 2 x 2 000 at H = 1): H = 1 9.71 s in chunks
-    of 1 000 and 9.84 s in chunks of 250; H = 3 13.8-14.2 s in chunks of 250, 14.3 s of 500 and
-    14.2-14.5 s of 1 000; H = 5 32.5-33.1 s in chunks of 250, 33.0 s of 125, 34.4-35.1 s of 500 and
-    36.4-37.7 s of 1 000; H = 10 (2 x 500 episodes) 88.0 s in chunks of 250, 94.0 s of 500."""
+    episode, and smaller chunks keep them in the cache). Measured fastest on a 2-core CPU, 2026-12-18:
+    the timings are in docs/benchmark.md (the one-step agents) and docs/planning.md (Speed)."""
     if not settings.planning:
         return 2000
     return controllers.DEFAULT_CHUNK if settings.horizon <= 2 else 250
