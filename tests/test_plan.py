@@ -141,6 +141,21 @@ def test_log_product_is_the_sum_of_the_logs_and_cannot_overflow(rng):
     assert float(below[0]) == pytest.approx(8 * np.log1p(1e38), rel=1e-15)
 
 
+def test_the_elementwise_logarithm_is_within_one_ulp_of_numpys(rng):
+    """problem.log (the planner's vectorisable float64 logarithm): within 1 ulp of NumPy's over 600
+    orders of magnitude, near 1 and at powers of 2, exact at 1, NaN kept."""
+    x = np.concatenate([10.0 ** rng.uniform(-300, 300, 200_000), 1.0 + 10.0 ** rng.uniform(-16, -1, 20_000),
+                        1.0 - 10.0 ** rng.uniform(-16, -1, 20_000), rng.uniform(0.5, 2.0, 20_000),
+                        [np.sqrt(0.5), np.sqrt(2.0), np.nextafter(np.sqrt(2.0), 0), 2.0 ** 1016, 2.0 ** 127],
+                        2.0 ** np.arange(-1000, 1001, 7)])
+    got = np.asarray(jax.jit(problem.log)(jnp.asarray(x)))
+    ref = np.log(x)
+    ulps = np.abs(got - ref) / np.spacing(np.abs(ref))
+    assert np.all(np.isfinite(got)) and float(np.max(ulps)) <= 1.0, float(np.max(ulps))
+    assert float(problem.log(jnp.asarray(1.0))) == 0.0
+    assert np.isnan(float(problem.log(jnp.asarray(np.nan))))
+
+
 def test_the_line_search_choice_is_the_first_minimum():
     """optimise.lowest: the lowest value's index and item, the first one on ties, NaN never chosen."""
     vals = jnp.asarray([3.0, 1.0, jnp.nan, 1.0, 2.0])

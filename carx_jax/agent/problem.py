@@ -7,8 +7,10 @@ z = f + F v (z = L^-1 phi, Lambda = L L'), so J is a sum of squares of affine ma
 ln(1 + |affine|^2). A :class:`Problem` holds the small matrices of one minimisation (one
 agent's best response, or the team's sum), and :func:`value`, :func:`grad_hess` are their
 closed forms. Newton's iterations use the same closed forms on the Gram form (:class:`Gram`:
-F'F, F'f, f'f formed once per problem), and every J of more than one step takes one logarithm
-per 8 steps (:func:`log_product`). An agent's own problem is causal (step t holds the plan's
+F'F, F'f, f'f formed once per problem); the line search scores its trial plans from J's
+polynomial part as one quadratic form and each step's q_t from symmetric (upper) forms
+(:func:`gram_value`). Every J of more than one step takes one logarithm per 8 steps
+(:func:`log_product`), by an elementwise float64 logarithm (:func:`log`). An agent's own problem is causal (step t holds the plan's
 controls up to v_t only): with its prefix (:func:`causal_prefix`) the Gram form skips the exact
 zeros of the later controls. :func:`symmetric` reads from the problem whether J(-v) = J(v) holds
 exactly (the one-step agents' symmetric phase).
@@ -21,10 +23,11 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from carx_jax.linalg import apply as _apply
-from carx_jax.linalg import prod_axis as _prod
 from carx_jax.linalg import sum_axis as _sum
 from carx_jax.types import Array
 
@@ -68,20 +71,60 @@ LOG_CAP = 2.0 ** 127  # each factor's cap: 8 capped factors stay under 2^1016, f
 def log_product(q: Array) -> Array:
     """sum_t ln(1 + q_t) over the last axis, with one logarithm per 8 terms: ln prod_t (1 + q_t).
 
-    The planner's line search scores 11 trial plans per Newton iteration, and each scalar
-    logarithm costs about ten multiply-adds on the CPU: one per 8 steps instead of one per
-    step is most of the planner's time at H = 5 (docs/planning.md, Speed). Each factor is
+    The planner's line search scores 11 trial plans per Newton iteration, and a logarithm
+    costs several multiply-adds: one per 8 steps instead of one per step was most of the
+    planner's time at H = 5 (docs/planning.md, Speed). Each factor is
     capped at 2^127 (1.7e38) so a product of 8 cannot overflow: a cap that binds means a
     regressor 1e19 times the prior's scale, where the variance term outweighs the log by
     dozens of orders of magnitude.
     """
-    n = q.shape[-1]
-    factors = jnp.minimum(1.0 + q, LOG_CAP)
-    logs = [jnp.log(_prod(factors[..., k:k + LOG_CHUNK], -1)) for k in range(0, n, LOG_CHUNK)]
-    total = logs[0]
-    for extra in logs[1:]:
-        total = total + extra
+    return _log_of_factors([q[..., t] for t in range(q.shape[-1])])
+
+
+def _log_of_factors(q: list[Array]) -> Array:
+    """:func:`log_product` of the steps' quadratic forms given one array per step."""
+    factors = [jnp.minimum(1.0 + qt, LOG_CAP) for qt in q]
+    total = None
+    for k in range(0, len(factors), LOG_CHUNK):
+        prod = factors[k]
+        for x in factors[k + 1:k + LOG_CHUNK]:
+            prod = prod * x
+        part = log(prod)
+        total = part if total is None else total + part
     return total
+
+
+_LN2_HI = 6.93147180369123816490e-01  # ln 2 in two parts: the first has 32 zero trailing bits, so k ln2_hi is exact
+_LN2_LO = 1.90821492927058770002e-10
+_ATANH_TERMS = 11  # 2 atanh(s) = 2 sum_k s^(2k+1)/(2k+1): 11 terms past the first reach 1e-18 at |s| <= 0.172
+
+
+def log(x: Array) -> Array:
+    """The natural logarithm of positive normal float64 numbers as elementwise arithmetic (no library call).
+
+    XLA's CPU backend takes a float64 logarithm by a scalar library call, several times the cost of
+    the multiply-adds around it; this one vectorises. x = 2^k m with m in [1/sqrt 2, sqrt 2) (the
+    exponent and mantissa read from the bits), then ln m = 2 atanh(s), s = (m - 1)/(m + 1), by its
+    odd series, and ln x = k ln 2 + ln m. Within 1 ulp of the correctly rounded logarithm (tested
+    against NumPy over 600 orders of magnitude). NaN stays NaN; zero, negatives, infinities and
+    subnormals are outside its domain (the planner's arguments are products of factors in [1, 2^127]).
+    """
+    bits = jax.lax.bitcast_convert_type(x, jnp.int64)
+    k = (bits >> 52) - 1023
+    m = jax.lax.bitcast_convert_type((bits & ((1 << 52) - 1)) | (1023 << 52), x.dtype)  # [1, 2)
+    high = m > 1.4142135623730951
+    m = jnp.where(high, 0.5 * m, m)
+    k = jnp.where(high, k + 1, k).astype(x.dtype)
+    f = m - 1.0
+    s = f / (2.0 + f)
+    z = s * s
+    series = 2.0 / (2 * _ATANH_TERMS + 1)
+    for j in range(_ATANH_TERMS - 1, 0, -1):
+        series = series * z + 2.0 / (2 * j + 1)
+    # 2 atanh(s) = 2 s + s z series, and 2 s = f - s f: ln m = f - s (f - z series), f exact
+    ln_m = f - s * (f - z * series)
+    out = k * _LN2_HI + (ln_m + k * _LN2_LO)
+    return jnp.where(jnp.isnan(x), x, out)
 
 
 def hessian_parts(pb: Problem) -> tuple[Array, Array]:
@@ -139,17 +182,50 @@ def _hessian_from(pb: Problem, y: Array, r: Array, w: Array, ftf: Array, fixed: 
 class Gram(NamedTuple):
     """The parts of a :class:`Problem` that Newton's iterations need, formed once per problem: with
     z = f + F v, F'z = c + A v and |z|^2 = s + v'(c + F'z), so an iteration never forms z (a
-    D-vector per agent and step) and costs P^2 per agent and step instead of 2 D P."""
+    D-vector per agent and step) and costs P^2 per agent and step instead of 2 D P. The line search
+    needs only J: its polynomial part sum a res^2 + b (1 + q) + e v^2 is one quadratic form in v
+    (poly0-2), and q = s + 2 c'v + v'A v is scored from A's upper form (half the products)."""
 
     A: Array  # (K, H, P, P) F'F
     c: Array  # (K, H, P) F'f
     s: Array  # (K, H) f'f
     fixed: Array  # (P, P) sum 2a g g' + 2 diag(e)
+    upper: Array  # (K, H, P, P) F'F in upper form (:func:`_upper`)
+    poly0: Array  # () J's polynomial part at v = 0: sum a d^2 + b (1 + f'f)
+    poly1: Array  # (P,) its linear coefficients, halved: sum a d g + b F'f
+    poly2: Array  # (P, P) its quadratic form sum a g g' + b F'F + diag(e), in upper form
 
 
 def gram(pb: Problem) -> Gram:
     ftf, fixed = hessian_parts(pb)
-    return Gram(A=ftf, c=_sum(pb.F * pb.f[..., :, None], -2), s=_sum(pb.f * pb.f, -1), fixed=fixed)
+    ftf_f = _sum(pb.F * pb.f[..., :, None], -2)
+    ff = _sum(pb.f * pb.f, -1)
+    a, b = pb.a[:, None], pb.b[:, None]
+    poly0 = _sum(_sum(a * pb.d * pb.d + b * (1.0 + ff), -1), 0)
+    poly1 = _sum(_sum(a[..., None] * pb.d[..., None] * pb.g + b[..., None] * ftf_f, 1), 0)
+    gg = a[..., None, None] * (pb.g[..., :, None] * pb.g[..., None, :]) + b[..., None, None] * ftf
+    poly2 = _sum(_sum(gg, 1), 0) + jnp.diag(pb.e)
+    return Gram(A=ftf, c=ftf_f, s=ff, fixed=fixed, upper=_upper(ftf), poly0=poly0, poly1=poly1, poly2=_upper(poly2))
+
+
+def _upper(m: Array) -> Array:
+    """A symmetric matrix's (last two axes) upper form: the diagonal, the upper triangle doubled, zeros below."""
+    p = m.shape[-1]
+    above = np.arange(p)[None, :] - np.arange(p)[:, None]  # j - i
+    return jnp.where(above > 0, 2.0 * m, jnp.where(above == 0, m, 0.0))
+
+
+def _form(const: Array, lin: Array, upper: Array, v: Array, n: int) -> Array:
+    """const + 2 lin'v + v'M v over the first n variables, from M's upper form (:func:`_upper`):
+    const + sum_i v_i (2 lin_i + M_ii v_i + 2 sum_{j>i} M_ij v_j), n(n + 1)/2 + n products instead
+    of n^2 + 2n. Leading axes (agents, steps) of const, lin (..., P) and upper (..., P, P) are kept."""
+    total = const
+    for i in range(n):
+        inner = 2.0 * lin[..., i] + upper[..., i, i] * v[..., i]
+        for j in range(i + 1, n):
+            inner = inner + upper[..., i, j] * v[..., j]
+        total = total + v[..., i] * inner
+    return total
 
 
 def causal_prefix(pb: Problem) -> tuple[int, ...]:
@@ -186,9 +262,15 @@ def _gram_terms(pb: Problem, gm: Gram, v: Array, prefix: tuple[int, ...] | None 
 
 
 def gram_value(pb: Problem, gm: Gram, v: Array, prefix: tuple[int, ...] | None = None) -> Array:
-    """:func:`value` from the Gram form (the same J up to rounding)."""
-    res, _, q = _gram_terms(pb, gm, v, prefix)
-    return _objective(pb, v, res, q)
+    """:func:`value` from the Gram form (the same J up to rounding), as the line search scores a trial plan:
+    J's polynomial part (the goal and variance terms and the control prior, a quadratic in v) as one
+    quadratic form (Gram.poly0-2), and each step's q_t from its own prefix of the plan for the logarithm.
+    Every q_t then feeds the logarithm only, so XLA computes it once."""
+    h, p = pb.d.shape[-1], v.shape[-1]
+    lengths = (p,) * h if prefix is None else prefix
+    q = [jnp.maximum(_form(gm.s[:, t], gm.c[:, t], gm.upper[:, t], v, n), 0.0) for t, n in enumerate(lengths)]
+    logs = jnp.log1p(q[0]) if h == 1 else _log_of_factors(q)  # one step: the one-step agents' log1p
+    return _form(gm.poly0, gm.poly1, gm.poly2, v, p) - _sum(pb.c * logs, 0)
 
 
 def gram_grad_hess(pb: Problem, gm: Gram, v: Array, prefix: tuple[int, ...] | None = None
@@ -227,4 +309,4 @@ def symmetric(pb: Problem) -> Array:
 
 
 __all__ = ["Problem", "Gram", "value", "log_product", "hessian_parts", "grad_hess", "gradient", "gram",
-           "gram_value", "gram_grad_hess", "causal_prefix", "symmetric", "LOG_CHUNK", "LOG_CAP"]
+           "gram_value", "gram_grad_hess", "causal_prefix", "symmetric", "log", "LOG_CHUNK", "LOG_CAP"]
