@@ -8,7 +8,8 @@ steps, 120 substeps, both conditions on common noise):
 * a cold process: ``python -c`` that imports, compiles and runs 10 000 episodes
   per condition, timed from outside (the target: under 5 s on 2 cores);
 * the plain per-episode NumPy loop of :mod:`carx_jax.numpy_loop` on a few episodes, and the ratio;
-* float32 against float64: speed and the largest change in the summary statistics;
+* float32 against float64: speed and the largest change in the summary statistics
+  (:mod:`carx_jax.bench_drift`);
 * with ``--peer`` only: the Numba peers of the engine's algorithm (:mod:`carx_jax.peer`, the exact
   and the fast kernel), checked against the engine and timed beside it (``peer.json``);
 * cost against the number of steps; each condition preset alone (``--conditions``); the peak
@@ -33,7 +34,7 @@ import jax
 import numpy as np
 
 import carx_jax
-from carx_jax import controllers, io, montecarlo, numpy_loop, stats
+from carx_jax import controllers, io, montecarlo, numpy_loop
 from carx_jax.config import ExperimentConfig
 from carx_jax.engine.process import split_host_devices
 from carx_jax.engine.program import clear_compiled
@@ -150,18 +151,6 @@ def time_numpy_loop(episodes: int = 3) -> dict:
     return {"episodes": total, "seconds": seconds, "episodes_per_s": total / seconds}
 
 
-def _summary_means(results) -> dict[str, float]:
-    summary = stats.summarize({c: (r.summaries, r.per_step) for c, r in results.items()})
-    out = {}
-    for c, cond in summary.conditions.items():
-        for a in cond.agents:
-            for key in ("mean_surprise", "mean_goal_nll", "final_error", "final_control"):
-                out[f"{c}/agent{a.agent}/{key}"] = a.metrics[key].mean
-    return out
-
-
-#: Episodes per planning preset (horizon > 1) when ``--conditions all`` surveys every preset: at 20 000
-#: a horizon-3 Newton preset takes about 5 minutes a call (docs/planning.md has their speed against H).
 SURVEY_PLAN_EPISODES = 1000
 
 
@@ -232,66 +221,6 @@ def _condition_entry(entry: str) -> tuple[str, int | None]:
     if not chunk.isdigit() or int(chunk) < 1:
         raise SystemExit(f"carx-jax-bench: --conditions entry {entry!r}: the chunk after '@' must be an integer >= 1")
     return name, int(chunk)
-
-
-def float32_drift(episodes: int) -> dict:
-    t64 = time_engine(episodes, dtype="float64")
-    t32 = time_engine(episodes, dtype="float32")
-    m64, m32 = _summary_means(t64["results"]), _summary_means(t32["results"])
-    diffs = {k: abs(m64[k] - m32[k]) for k in m64}
-    worst = max(diffs, key=diffs.get)
-    u64 = t64["results"]["coupled"].summaries["final_control"]
-    u32 = t32["results"]["coupled"].summaries["final_control"]
-    return {
-        "episodes_per_condition": episodes,
-        "float64_episodes_per_s": t64["episodes_per_s"],
-        "float32_episodes_per_s": t32["episodes_per_s"],
-        "speedup_float32": t32["episodes_per_s"] / t64["episodes_per_s"],
-        "largest_statistic_change": {"statistic": worst, "abs": diffs[worst], "float64": m64[worst]},
-        "share_episodes_final_control_differs": float(np.mean(np.any(u64 != u32, axis=1))),
-    }
-
-
-def horizon_drift(steps_list=(90, 1000, 10000), episodes: int = 200, kept: int = 32) -> list[dict]:
-    """float32 against float64 on the same noise, at several horizons (both conditions).
-
-    Per horizon: the share of the first ``kept`` episodes whose control sequence
-    differs anywhere, the median first step at which it does, the share of all their
-    (step, agent) controls that differ, the largest change of a summary mean over
-    ``episodes`` episodes (and which), and the diverged (non-finite) episodes of each.
-    """
-    rows = []
-    for steps in steps_list:
-        res = {}
-        for dtype in ("float64", "float32"):
-            cfg = _cfg(episodes, steps=steps, dtype=dtype, chunk=min(episodes, 1000))
-            cfg = dataclasses.replace(cfg, mc=dataclasses.replace(cfg.mc, keep_trajectories=kept))
-            res[dtype] = montecarlo.run(cfg)
-        m64, m32 = _summary_means(res["float64"]), _summary_means(res["float32"])
-        diffs = {k: abs(m64[k] - m32[k]) for k in m64 if m64[k] is not None and m32[k] is not None}
-        worst = max(diffs, key=diffs.get)
-        differs, first, share = [], [], []
-        for c in res["float64"]:
-            u64 = np.asarray(res["float64"][c].kept.u, np.float64)
-            u32 = np.asarray(res["float32"][c].kept.u, np.float64)
-            d = np.any(u64 != u32, axis=2)  # (episodes, steps)
-            differs.append(d.any(axis=1))
-            first += [int(np.argmax(row)) + 1 for row in d if row.any()]
-            share.append(float(np.mean(u64 != u32)))
-        rows.append({
-            "steps": steps,
-            "episodes_per_condition": episodes,
-            "share_episodes_controls_differ": float(np.mean(np.concatenate(differs))),
-            "median_first_differing_step": float(np.median(first)) if first else None,
-            "share_controls_differ": float(np.mean(share)),
-            "largest_statistic_change": {"statistic": worst, "abs": diffs[worst], "float64": m64[worst]},
-            "diverged": {d: {c: int((~r.summaries["finite"]).sum()) for c, r in res[d].items()} for d in res},
-        })
-        r = rows[-1]
-        print(f"  float32 at {steps:>6} steps: controls differ in {r['share_episodes_controls_differ']:.0%} of "
-              f"episodes (median first step {r['median_first_differing_step']}), largest statistic change "
-              f"{diffs[worst]:.3g} ({worst}); diverged {r['diverged']['float32']}", flush=True)
-    return rows
 
 
 def _plot(bench: dict, path: pathlib.Path) -> None:
@@ -401,9 +330,11 @@ def main(argv=None) -> int:
             if getattr(args, kind):
                 bench_variants.run(kind, 200 if args.quick else args.variant_episodes, pathlib.Path(args.out))
         return 0
+    from carx_jax import bench_drift
+
     if args.only_drift:
         out = pathlib.Path(args.out)
-        io.write_json(out / "drift.json", json.loads(json.dumps({"horizons": horizon_drift()})))
+        io.write_json(out / "drift.json", json.loads(json.dumps({"horizons": bench_drift.horizon_drift()})))
         print(f"wrote {out / 'drift.json'}")
         return 0
     if args.only_conditions:
@@ -452,11 +383,11 @@ def main(argv=None) -> int:
         bench["speedup_vs_numpy_loop"] = best / loop["episodes_per_s"]
         print(f"  NumPy loop: {loop['episodes_per_s']:.2f} episodes/s; engine/loop = "
               f"{bench['speedup_vs_numpy_loop']:,.0f}x", flush=True)
-    bench["float32"] = float32_drift(min(2000, max(counts)))
+    bench["float32"] = bench_drift.float32_drift(min(2000, max(counts)))
     f32 = bench["float32"]
     print(f"  float32: {f32['speedup_float32']:.2f}x the float64 speed; largest statistic change "
           f"{f32['largest_statistic_change']['abs']:.2e} ({f32['largest_statistic_change']['statistic']})", flush=True)
-    bench["float32_horizons"] = horizon_drift(episodes=50 if args.quick else 200)
+    bench["float32_horizons"] = bench_drift.horizon_drift(episodes=50 if args.quick else 200)
     steps_rows = []
     for steps in (30, 90, 270):
         r = time_engine(1000 if not args.quick else 100, steps=steps)
