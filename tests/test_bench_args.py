@@ -53,3 +53,20 @@ def test_the_horizon_target_runs_issue_10s_case_in_a_new_process(monkeypatch, tm
     with pytest.raises(SystemExit):
         bench.main(["--horizon-target", "--target-episodes", "0", "--out", str(tmp_path)])
     assert "--target-episodes: 0 is not an integer >= 1" in capsys.readouterr().err
+
+
+def test_the_float32_drift_compares_the_two_precisions_on_the_same_noise():
+    """bench_drift.horizon_drift (``--only-drift``): float32 really runs in float32, so its controls
+    part from float64's (docs/reliability.md: in every episode), and the row says where and how far."""
+    import math
+
+    from carx_jax import bench_drift
+
+    (row,) = bench_drift.horizon_drift(steps_list=(12,), episodes=8, kept=4)
+    assert row["steps"] == 12 and row["episodes_per_condition"] == 8
+    assert 0.0 < row["share_episodes_controls_differ"] <= 1.0 and 0.0 < row["share_controls_differ"] <= 1.0
+    assert 1 <= row["median_first_differing_step"] <= 12
+    worst = row["largest_statistic_change"]
+    assert worst["statistic"].split("/")[0] in ("coupled", "uncoupled") and worst["abs"] > 0
+    assert math.isfinite(worst["float64"])
+    assert row["diverged"] == {d: {"coupled": 0, "uncoupled": 0} for d in ("float64", "float32")}
