@@ -10,10 +10,11 @@ closed forms. Newton's iterations use the same closed forms on the Gram form (:c
 F'F, F'f, f'f formed once per problem); the line search scores its trial plans from J's
 polynomial part as one quadratic form and each step's q_t from symmetric (upper) forms
 (:func:`gram_value`). Every J of more than one step takes one logarithm per 8 steps
-(:func:`log_product`), by an elementwise float64 logarithm (:func:`log`). An agent's own problem is causal (step t holds the plan's
-controls up to v_t only): with its prefix (:func:`causal_prefix`) the Gram form skips the exact
-zeros of the later controls. :func:`symmetric` reads from the problem whether J(-v) = J(v) holds
-exactly (the one-step agents' symmetric phase).
+(:func:`log_product`), by an elementwise float64 logarithm (:func:`log`). An agent's own
+problem is causal (step t holds the plan's controls up to v_t only): with its prefix
+(:func:`causal_prefix`) the Gram form skips the exact zeros of the later controls.
+:func:`symmetric` reads from the problem whether J(-v) = J(v) holds exactly (the one-step
+agents' symmetric phase).
 
 Sums over the small static axes are written out (:mod:`carx_jax.linalg`), so an episode's
 numbers never depend on how many episodes run beside it.
@@ -94,7 +95,7 @@ def _log_of_factors(q: list[Array]) -> Array:
     return total
 
 
-_LN2_HI = 6.93147180369123816490e-01  # ln 2 in two parts: the first has 32 zero trailing bits, so k ln2_hi is exact
+_LN2_HI = 6.93147180369123816490e-01  # ln 2 in two parts: this one ends in 21 zero bits (k ln2_hi exact, |k| < 2^21)
 _LN2_LO = 1.90821492927058770002e-10
 _ATANH_TERMS = 11  # 2 atanh(s) = 2 sum_k s^(2k+1)/(2k+1): 11 terms past the first reach 1e-18 at |s| <= 0.172
 
@@ -262,10 +263,11 @@ def _gram_terms(pb: Problem, gm: Gram, v: Array, prefix: tuple[int, ...] | None 
 
 
 def gram_value(pb: Problem, gm: Gram, v: Array, prefix: tuple[int, ...] | None = None) -> Array:
-    """:func:`value` from the Gram form (the same J up to rounding), as the line search scores a trial plan:
-    J's polynomial part (the goal and variance terms and the control prior, a quadratic in v) as one
-    quadratic form (Gram.poly0-2), and each step's q_t from its own prefix of the plan for the logarithm.
-    Every q_t then feeds the logarithm only, so XLA computes it once."""
+    """:func:`value` from the Gram form, as the line search scores a trial plan: J's polynomial part
+    (the goal and variance terms and the control prior, a quadratic in v) as one quadratic form
+    (Gram.poly0-2), and each step's q_t from its own prefix of the plan, for the logarithm only (so
+    XLA computes it once). The same J up to rounding, relative to the size of its terms: the
+    expanded forms cancel where a residual or q is small against its parts (tested to 1e-12)."""
     h, p = pb.d.shape[-1], v.shape[-1]
     lengths = (p,) * h if prefix is None else prefix
     q = [jnp.maximum(_form(gm.s[:, t], gm.c[:, t], gm.upper[:, t], v, n), 0.0) for t, n in enumerate(lengths)]
