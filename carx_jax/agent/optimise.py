@@ -24,6 +24,7 @@ METHODS = ("adam", "sgd", "lbfgs")
 CONSTRAINTS = ("project", "barrier")
 START_NAMES = ("previous plan shifted", "u_min/2", "0", "u_max/2", "u_min", "u_max")
 LINE_SEARCH = 10  # step sizes 1, 1/2, ..., 2^-9 (and 0) tried at once in each Newton iteration
+TRIAL_LANES = 8  # the trial plans are padded to a multiple of this (more than 4 of them)
 
 
 class PlanSpec(NamedTuple):
@@ -86,7 +87,12 @@ def newton(pb: Problem, v0: Array, steps: int, line_search: int = LINE_SEARCH, g
     Hessian come from the problem's :class:`Gram` form (``gm``, formed here if not given), with the
     exact zeros of a causal problem skipped where ``prefix`` is given (:func:`carx_jax.agent.problem.causal_prefix`).
     """
-    steps_sizes = jnp.asarray([2.0 ** -k for k in range(line_search)] + [0.0], v0.dtype)
+    sizes = [2.0 ** -k for k in range(line_search)] + [0.0]
+    # repeats of s = 0 up to a multiple of TRIAL_LANES: they never win (a tie keeps the earlier
+    # trial), and XLA's CPU code scores a whole number of vector widths (11 trial plans took 2x the
+    # time of 16: docs/planning.md, Speed)
+    sizes += [0.0] * (-len(sizes) % TRIAL_LANES if len(sizes) > TRIAL_LANES // 2 else 0)
+    steps_sizes = jnp.asarray(sizes, v0.dtype)
     gm = gram(pb) if gm is None else gm
 
     def body(_, v):
