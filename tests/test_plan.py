@@ -124,6 +124,23 @@ def test_causal_problems_skip_only_exact_zeros(rng, h):
     assert np.all(np.abs(skipped - dense) <= 2e-7)
 
 
+def test_the_padded_line_search_keeps_the_plans_to_the_bit(rng, monkeypatch):
+    """optimise.TRIAL_LANES: the trial step sizes are padded with repeats of s = 0 (16 trial plans for
+    11) for the CPU's vector width; a repeat never wins a tie, so Newton's plans are the unpadded ones."""
+    h = 5
+    pbs = [causal_problem(rng, h=h) for _ in range(60)]
+    batch = jax.tree.map(lambda *x: jnp.stack(x), *pbs)
+    v0 = jnp.asarray(rng.uniform(-1, 1, (len(pbs), h)))
+
+    def plans():
+        solve = jax.jit(jax.vmap(lambda pb, v: optimise.newton(pb, v, 10, prefix=tuple(range(1, h + 1)))))
+        return np.asarray(solve(batch, v0))
+
+    padded = plans()
+    monkeypatch.setattr(optimise, "TRIAL_LANES", 1)  # no padding
+    np.testing.assert_array_equal(padded, plans())
+
+
 def test_log_product_is_the_sum_of_the_logs_and_cannot_overflow(rng):
     """sum_t ln(1 + q_t) with one logarithm per 8 factors: equal to the sum of log1p to round-off
     over 20 orders of magnitude of q, and finite where an uncapped product of 8 would overflow."""
