@@ -196,6 +196,18 @@ def test_modified_cholesky_solves_and_makes_a_descent_direction(rng):
     assert np.all(np.isfinite(d)) and float(d @ b) > 0  # -d descends along -grad = -b
 
 
+def test_the_pivot_floor_is_the_largest_diagonal_entry_exactly(rng):
+    """optimise.pivot_floor (a chain of maxima) gives jnp.max's floor to the bit, under vmap too, NaN kept."""
+    hess = rng.standard_normal((500, 5, 5)) * 10.0 ** rng.integers(-8, 9, (500, 1, 1))
+    hess[3, 2, 2] = np.nan
+    hess[4] = -0.0
+    reference = 1e-12 * (1.0 + np.max(np.abs(np.diagonal(hess, axis1=1, axis2=2)), axis=1))
+    chain = jax.jit(jax.vmap(lambda h: optimise.pivot_floor([h[i, i] for i in range(5)])))
+    floor = np.asarray(chain(jnp.asarray(hess)))
+    assert np.isnan(floor[3]) and floor[4] == 1e-12
+    assert np.array_equal(floor, reference, equal_nan=True)
+
+
 def _minimised(pbs, warm, spec):
     return jax.jit(jax.vmap(lambda p, w: optimise.minimise(p, w, spec)))(pbs, warm)
 
@@ -430,7 +442,24 @@ def test_controller_objective_matches_the_oracle(case):
         m, var = prediction(i, V, **beliefs, **layout)
         np.testing.assert_allclose(float(info.pred_mean[i]), m, rtol=1e-9, atol=1e-9)
         np.testing.assert_allclose(float(info.pred_var[i]), var, rtol=1e-9, atol=1e-9)
+        if active[i]:  # the Laplace variance: the inverse of the oracle's Hessian over the own plan, [0, 0]
+            hess = _fd_hessian(lambda w: horizon_efe(i, np.vstack([V[:i], w[None], V[i + 1:]]), **beliefs, **goals,
+                                                     **layout), V[i])
+            np.testing.assert_allclose(float(info.u_var[i]), np.linalg.inv(hess)[0, 0], rtol=1e-5)
+        else:
+            assert float(info.u_var[i]) == 0.0
     assert np.all(np.isfinite(np.asarray(info.grad_norm)))
+
+
+def _fd_hessian(fun, x, step=1e-4):
+    """The Hessian of fun at x by central differences (errors about step^2 and eps |fun| / step^2)."""
+    n = x.shape[0]
+    hess = np.zeros((n, n))
+    for i in range(n):
+        for j in range(n):
+            ei, ej = step * np.eye(n)[i], step * np.eye(n)[j]
+            hess[i, j] = (fun(x + ei + ej) - fun(x + ei - ej) - fun(x - ei + ej) + fun(x - ei - ej)) / (4 * step ** 2)
+    return 0.5 * (hess + hess.T)
 
 
 CAUSAL_CASES = {**CASES, "shared-controls-2": (2, 3, (), dict(memory_other_u=2))}

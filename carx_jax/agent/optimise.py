@@ -75,6 +75,18 @@ def lowest(values: Array, items: Array | None = None) -> tuple[Array, Array | No
     return index, item
 
 
+def pivot_floor(diagonal: list[Array]) -> Array:
+    """The modified Cholesky factor's smallest pivot for a Hessian of this diagonal: 1e-12 (1 + max |entry|).
+
+    The maximum is a chain of elementwise maxima (exact and NaN-propagating, as ``jnp.max``): XLA's
+    CPU code sent ``jnp.max``'s reduction of P numbers per problem to a library kernel of its own,
+    and the chain fuses with its neighbours (the same plans, 1.04x: docs/planning.md, Speed)."""
+    top = jnp.abs(diagonal[0])
+    for entry in diagonal[1:]:
+        top = jnp.maximum(top, jnp.abs(entry))
+    return 1e-12 * (1.0 + top)
+
+
 def newton(pb: Problem, v0: Array, steps: int, line_search: int = LINE_SEARCH, gm: Gram | None = None,
            prefix: tuple[int, ...] | None = None) -> Array:
     """``steps`` iterations of projected Newton from v0 (inside [lo, hi]).
@@ -100,7 +112,7 @@ def newton(pb: Problem, v0: Array, steps: int, line_search: int = LINE_SEARCH, g
         held = ((v <= pb.lo) & (grad > 0)) | ((v >= pb.hi) & (grad < 0))
         free = ~held
         m = jnp.where(free[:, None] & free[None, :], hess, jnp.eye(v.shape[0], dtype=v.dtype))
-        floor = 1e-12 * (1.0 + jnp.max(jnp.abs(jnp.diagonal(hess))))
+        floor = pivot_floor([hess[i, i] for i in range(v.shape[0])])
         direction = cho_solve(cholesky(m, floor), jnp.where(free, grad, 0.0))
         direction = jnp.where(free, direction, grad)
         trial = jnp.clip(v[None, :] - steps_sizes[:, None] * direction[None, :], pb.lo, pb.hi)
@@ -224,4 +236,4 @@ def minimise(pb: Problem, warm: Array, spec: PlanSpec, lead: int = 0, prefix: tu
 
 
 __all__ = ["PlanSpec", "OPTIMIZERS", "METHODS", "CONSTRAINTS", "START_NAMES", "LINE_SEARCH", "projected_gradient",
-           "first_minimum", "lowest", "newton", "optax_run", "starts", "minimise"]
+           "first_minimum", "lowest", "pivot_floor", "newton", "optax_run", "starts", "minimise"]
