@@ -149,14 +149,18 @@ def solve(ob: Objective, warm: Array, spec: PlanSpec, active: np.ndarray, limits
             pb = _own_problem(ob, i, W, lo, hi)
             return minimise(pb, W[i], spec, prefix=causal_prefix(pb) if causal else None)
 
-        for _ in range(iters):
-            prev = V
+        def sweep(_, carry):
+            V = carry[1]
+            W = V
             if spec.solver == "jacobi":
-                V = jax.vmap(best_response, in_axes=(0, None))(jnp.arange(n), V)
+                W = jax.vmap(best_response, in_axes=(0, None))(jnp.arange(n), V)
             else:  # gauss_seidel: in index order, each on the newest plans
                 for i in range(n):
-                    V = V.at[i].set(best_response(i, V))
-            V = jnp.where(act, V, 0.0)
+                    W = W.at[i].set(best_response(i, W))
+            return V, jnp.where(act, W, 0.0)
+
+        # the nested iterations in a loop, not unrolled: one copy of the best responses to compile
+        prev, V = sweep(0, (prev, V)) if iters == 1 else jax.lax.fori_loop(0, iters, sweep, (prev, V))
     residual = jnp.max(jnp.abs(V - prev), axis=1)
 
     def report(i):
