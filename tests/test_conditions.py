@@ -89,6 +89,23 @@ def test_arx_conditions_give_the_same_bits_beside_other_conditions_and_in_any_or
                 np.testing.assert_array_equal(other[name].kept[f], v)
 
 
+def test_planning_conditions_give_the_same_bits_beside_each_other_as_alone():
+    """An uncoupled planning condition runs one best response per step (its agents separate, so that is
+    the fixed point) and a coupled one agent.nested.iters: each has a program of its own, and its
+    numbers do not depend on what runs beside it (the uncoupled agents once ran the coupled
+    condition's three nested iterations when both were in one run, and their plans moved by 0.4)."""
+    plan = ["agent.optimizer=newton", "agent.horizon=2", "episodes=8", "mc.chunk_size=8", "mc.keep_trajectories=8"]
+    both = load_config([*FOUR, *plan, "conditions=[coupled,uncoupled]"])
+    assert [g.names for g in engine_groups.make_groups([both])] == [("coupled",), ("uncoupled",)]
+    res = montecarlo.run(both)
+    for name in ("uncoupled", "coupled"):
+        alone = montecarlo.run(load_config([*FOUR, *plan, f"conditions=[{name}]"]))[name]
+        for k, v in alone.summaries.items():
+            np.testing.assert_array_equal(res[name].summaries[k], v, err_msg=f"{name} {k}")
+        for f, v in alone.kept.items():
+            np.testing.assert_array_equal(res[name].kept[f], v, err_msg=f"{name} {f}")
+
+
 def test_control_effort_is_the_mean_square_control(four):
     _, res = four
     for name, r in res.items():

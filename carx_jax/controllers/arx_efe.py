@@ -345,6 +345,11 @@ def build(settings: AgentConfig, ctx: controllers.Context) -> controllers.Contro
     planning = settings.planning
     pspec = settings.plan_spec()
     horizon = settings.horizon if planning else 1
+    # the nested iterations a best response runs: spec.iters for coupled agents, one for separate ones
+    # (their fixed point). It decides the program, so it is in the layout: an uncoupled condition beside
+    # a coupled one runs its own program, with the numbers it has alone
+    coupled = settings.topology != "none"
+    nested = (coupled if pspec.solver != "team" else None) if planning else None
     own = mspec.own_features()
 
     def init(params: Params, y0: Array) -> State:
@@ -375,8 +380,8 @@ def build(settings: AgentConfig, ctx: controllers.Context) -> controllers.Contro
                                        yhist.dtype)
         ob = plan.objective(beliefs, x0, G, p.goal_mean, p.goal_var, jnp.broadcast_to(p.eta, p.goal_mean.shape),
                             form=settings.efe_form, terms=settings.efe_terms.names(), forward=belief.forward)
-        V, pinfo = plan.solve(ob, plan.shifted(state.plan), pspec, active, spec.u_limits,
-                              coupled=settings.topology != "none", causal=True)
+        V, pinfo = plan.solve(ob, plan.shifted(state.plan), pspec, active, spec.u_limits, coupled=coupled,
+                              causal=True)
         vec = V.reshape(-1)
         x1 = x0[:, 0] + linalg.apply(G[:, 0], vec)  # the regressors of the applied controls
         z = ob.f[:, 0] + linalg.apply(ob.F[:, 0], vec)
@@ -415,7 +420,9 @@ def build(settings: AgentConfig, ctx: controllers.Context) -> controllers.Contro
         return nxt, u_in, Info(pred_mean=pred_mean, pred_var=pred_var, surprise=surprise, efe=efe_u)
 
     field = jax.ShapeDtypeStruct((n,), dtype)
-    return controllers.Controller(name=NAME, init=init, step=step, params=params, layout=(spec, ctx.steps, ctx.dtype, tuple(drives), n_inputs, pspec if planning else None),
+    return controllers.Controller(name=NAME, init=init, step=step, params=params,
+                                  layout=(spec, ctx.steps, ctx.dtype, tuple(drives), n_inputs,
+                                          pspec if planning else None, nested),
                                   summary_fields=("surprise",),
                                   info={f: field for f in (PlanStepInfo if planning else Info)._fields})
 
