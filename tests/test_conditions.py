@@ -257,3 +257,30 @@ def test_certainty_equivalence_and_caution_never_move_from_the_exact_zero_start(
         np.testing.assert_array_equal(res[name].kept.y, res["zero"].kept.y, err_msg=name)
         np.testing.assert_array_equal(res[name].summaries["mean_goal_nll"], res["zero"].summaries["mean_goal_nll"])
     assert np.any(res["coupled"].kept.u != 0.0)
+
+
+PRESETS_BY_CONTROLLER = {  # the condition presets that share a controller (configs/condition)
+    "arx_efe": ["coupled", "uncoupled", "neighbours", "shared_controls", "qcr", "qcr_uncoupled", "cautious",
+                "cautious_uncoupled", "probing", "probing_uncoupled", "explore", "explore_uncoupled"],
+    "arx_efe planning": ["planning", "team"],
+    "pid": ["pid", "pid_published"],
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("family", sorted(PRESETS_BY_CONTROLLER))
+def test_every_preset_gives_the_same_bits_beside_the_others_of_its_controller(family):
+    """Conditions of one controller share a program where their layouts agree; whatever decides the
+    code must be in the layout, or a condition would run with its neighbour's setting. Each preset
+    beside the others of its controller equals itself alone, every summary and kept array."""
+    names = PRESETS_BY_CONTROLLER[family]
+    base = ["episodes=4", "steps=12", "mc.chunk_size=4", "mc.keep_trajectories=4", "mc.progress=off",
+            "output.figures=false"]
+    together = montecarlo.run(load_config([*base, f"conditions=[{','.join(names)}]"]))
+    for name in names:
+        alone = montecarlo.run(load_config([*base, f"conditions=[{name}]"]))[name]
+        assert alone.controller == together[name].controller
+        for k, v in alone.summaries.items():
+            np.testing.assert_array_equal(together[name].summaries[k], v, err_msg=f"{name} {k}")
+        for f, v in alone.kept.items():
+            np.testing.assert_array_equal(together[name].kept[f], v, err_msg=f"{name} {f}")
