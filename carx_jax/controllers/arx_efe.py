@@ -16,7 +16,10 @@ agents also keep the other agents' past outputs in their regressors
 Coupled and uncoupled agents share one program: the program always has the
 coupled regressor layout, and an uncoupled agent's other-agent slots are held at
 exactly 0 by its feature mask (a traced param), so their coefficients keep the
-prior to the bit and every other number is the uncoupled model's. The coupling
+prior to the bit and every other number is the uncoupled model's. Planning agents
+(``agent.optimizer`` newton or optax) are the exception: coupled ones run
+``agent.nested.iters`` nested iterations per step and separate ones a single best
+response, so the two compile as two programs (the flag is in the layout). The coupling
 topology (``agent.coupling``: every other agent, the neighbours i - 1 and i + 1,
 or none) and the other agents' controls (``agent.memory_other_u``) are the same
 kind of mask.
