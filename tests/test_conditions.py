@@ -1,6 +1,7 @@
 """Conditions as presets: any number, any controller, the same noise, the reference paired against the rest."""
 
 import dataclasses
+import functools
 import json
 
 import numpy as np
@@ -259,21 +260,43 @@ def test_certainty_equivalence_and_caution_never_move_from_the_exact_zero_start(
     assert np.any(res["coupled"].kept.u != 0.0)
 
 
-PRESETS_BY_CONTROLLER = {  # the condition presets that share a controller (configs/condition)
-    "arx_efe": ["coupled", "uncoupled", "neighbours", "shared_controls", "qcr", "qcr_uncoupled", "cautious",
-                "cautious_uncoupled", "probing", "probing_uncoupled", "explore", "explore_uncoupled"],
-    "arx_efe planning": ["planning", "team"],
-    "pid": ["pid", "pid_published"],
-}
+@functools.cache
+def preset_families() -> dict[str, list[str]]:
+    """The condition presets of configs/condition that run on the default plant, by controller (the
+    planning ARX-EFE presets apart), the families with two or more members."""
+    import pathlib
+
+    import yaml
+
+    families: dict[str, list[str]] = {}
+    for path in sorted((pathlib.Path(carx_jax.__file__).parents[1] / "configs" / "condition").glob("*.yaml")):
+        data = yaml.safe_load(path.read_text())
+        try:
+            load_config([f"conditions=[{path.stem}]"])
+        except ConfigError:  # a preset for another plant (pid_chain3: three masses)
+            continue
+        planning = (data.get("settings") or {}).get("optimizer") in ("newton", "optax")
+        families.setdefault(data["controller"] + (" planning" if planning else ""), []).append(path.stem)
+    return {k: v for k, v in families.items() if len(v) > 1}
+
+
+FAMILIES = ("arx_efe", "arx_efe planning", "pid")  # preset_families()'s keys: a new family joins this list
+
+
+def test_the_preset_families_hold_the_presets_that_share_a_controller():
+    families = preset_families()
+    assert set(families) == set(FAMILIES), "a new family of presets: add it to FAMILIES"
+    assert {"coupled", "uncoupled", "qcr", "explore_uncoupled"} <= set(families["arx_efe"])
+    assert {"planning", "team"} <= set(families["arx_efe planning"])
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("family", sorted(PRESETS_BY_CONTROLLER))
+@pytest.mark.parametrize("family", FAMILIES)
 def test_every_preset_gives_the_same_bits_beside_the_others_of_its_controller(family):
     """Conditions of one controller share a program where their layouts agree; whatever decides the
     code must be in the layout, or a condition would run with its neighbour's setting. Each preset
     beside the others of its controller equals itself alone, every summary and kept array."""
-    names = PRESETS_BY_CONTROLLER[family]
+    names = preset_families()[family]
     base = ["episodes=4", "steps=12", "mc.chunk_size=4", "mc.keep_trajectories=4", "mc.progress=off",
             "output.figures=false"]
     together = montecarlo.run(load_config([*base, f"conditions=[{','.join(names)}]"]))
