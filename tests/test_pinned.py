@@ -78,7 +78,7 @@ ADDED = {"plant": {"process_noise_var": 0.0, "actuated": []},
          "agent": {"coupling": "full", "memory_other_u": 0, "optimizer": "stationary", "horizon": 1,
                    "opt": {"steps": None, "restarts": 6, "method": "adam", "learning_rate": 0.05,
                            "constraint": "project", "barrier": [1e-2, 1e-10], "line_search": 10, "race": [0, 0]},
-                   "nested": {"solver": "jacobi", "iters": 3}},
+                   "nested": {"solver": "jacobi", "iters": 3, "restarts": None, "steps": None}},
          "stats": {"reference": None}}
 
 

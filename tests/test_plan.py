@@ -279,6 +279,13 @@ def test_newtons_speed_settings_keep_the_plans_feasible_and_descending(speed_cas
     (["agent.optimizer=optax", "agent.horizon=3", "agent.opt.race=[3,2]"], "agent.opt.race",
      "newton only (it is optax)"),
     (["agent.opt.line_search=4"], "agent.opt.line_search", "newton only (it is stationary)"),
+    (["agent.optimizer=newton", "agent.horizon=3", "agent.nested.restarts=0"], "agent.nested.restarts",
+     ">= 1 and <= 6"),
+    (["agent.optimizer=newton", "agent.horizon=3", "agent.nested.restarts=7"], "agent.nested.restarts",
+     ">= 1 and <= 6"),
+    (["agent.optimizer=newton", "agent.horizon=3", "agent.nested.steps=0"], "agent.nested.steps", ">= 1"),
+    (["agent.optimizer=newton", "agent.horizon=3", "agent.nested.solver=team", "agent.nested.restarts=1"],
+     "agent.nested.restarts", "team has no nested iterations"),
 ])
 def test_newtons_speed_settings_say_what_is_allowed(overrides, field, words):
     with pytest.raises(checks.ConfigError) as err:
@@ -574,6 +581,46 @@ def test_gauss_seidel_reaches_a_one_way_fixed_point_in_one_iteration(rng):
         return sum(float(problem.value(plan._own_problem(ob, i, V, -1.0, 1.0), V[i])) for i in range(n))
 
     assert summed(team) <= summed(gs1) + 1e-9 * max(1.0, abs(summed(gs1)))
+
+
+def _coupled_objective(rng, n=2, h=3, d=4):
+    p = n * h
+    return plan.Objective(
+        d=jnp.asarray(rng.standard_normal((n, h))), g=jnp.asarray(rng.standard_normal((n, h, p))),
+        f=jnp.asarray(rng.standard_normal((n, h, d))), F=jnp.asarray(rng.standard_normal((n, h, d, p))),
+        a=jnp.asarray(rng.uniform(0.3, 1.0, n)), b=jnp.asarray(rng.uniform(0.05, 0.3, n)), c=0.5 * jnp.ones(n),
+        eta=1e-3 * jnp.ones(n))
+
+
+def test_the_later_nested_iterations_run_their_own_settings_from_the_first_ones_plans(rng):
+    """``agent.nested.restarts``/``steps`` (issue 10's speed, opt-in): the first nested iteration runs
+    ``agent.opt``'s starts and steps, the later ones theirs, starting from the plans the first reached.
+    Three iterations so set are one iteration of the full planner followed by two of the later
+    settings, and with one start each later best response starts at its previous plan, where Newton
+    never rises: no agent's J (the others' plans held) is above its J at the plan it started from."""
+    n, h = 2, 3
+    active, box = np.array([True, True]), (-1.0, 1.0)
+    full = optimise.PlanSpec(horizon=h, iters=3)
+    fast = full._replace(later=(1, 4))
+    later = fast.after_first()
+    assert later == full._replace(restarts=1, steps=4) and full.after_first() is None
+    for _ in range(6):
+        ob = _coupled_objective(rng, n, h)
+        warm = jnp.asarray(rng.uniform(-1, 1, (n, h)))
+        run = jax.jit(lambda ob, warm, spec: plan.solve(ob, warm, spec, active, box, coupled=True), static_argnums=2)
+        got, info = run(ob, warm, fast)
+        first, _ = run(ob, warm, full._replace(iters=1))
+        second, _ = run(ob, first, later._replace(iters=1))
+        then, info2 = run(ob, first, later._replace(iters=2))
+        np.testing.assert_allclose(np.asarray(got), np.asarray(then), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(info.nested_residual), np.asarray(info2.nested_residual), atol=1e-12)
+        for i in range(n):  # the Jacobi best response from the first iteration's plans
+            pb = plan._own_problem(ob, i, first, *box)
+            assert float(problem.value(pb, second[i])) <= float(problem.value(pb, first[i])) + 1e-12
+        assert np.all(np.abs(np.asarray(got)) <= 1.0) and np.all(np.isfinite(np.asarray(got)))
+    # separate agents get one best response, with agent.opt's settings: the later ones change nothing
+    alone = [plan.solve(ob, warm, spec, active, box, coupled=False)[0] for spec in (full, fast)]
+    assert np.array_equal(np.asarray(alone[0]), np.asarray(alone[1]))
 
 
 def test_uncoupled_agents_need_no_nested_iteration(rng):

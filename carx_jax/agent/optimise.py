@@ -43,6 +43,17 @@ class PlanSpec(NamedTuple):
     barrier: tuple[float, float] = (1e-2, 1e-10)
     line_search: int = LINE_SEARCH
     race: tuple[int, int] = (0, 0)
+    later: tuple[int, int] = (0, 0)  # (restarts, steps) of the nested iterations after the first; 0: as the first
+
+    def after_first(self) -> "PlanSpec | None":
+        """The settings of the best responses after the first nested iteration, or None where they are the
+        first's (``later`` (0, 0)). Their starts are the first ``later[0]`` of :data:`START_NAMES` (the warm
+        start is the previous iteration's plan) and they run ``later[1]`` iterations, with no race."""
+        if self.later == (0, 0):
+            return None
+        restarts, steps = self.later
+        return self._replace(restarts=restarts or self.restarts, steps=steps or self.steps, race=(0, 0),
+                             later=(0, 0))
 
 
 def projected_gradient(pb: Problem, v: Array, grad: Array) -> Array:

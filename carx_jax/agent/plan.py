@@ -145,22 +145,31 @@ def solve(ob: Objective, warm: Array, spec: PlanSpec, active: np.ndarray, limits
         lead = int(np.flatnonzero(active)[0]) * h
         prev, V = V, minimise(team_problem(ob, active, lo, hi), V.reshape(-1), spec, lead).reshape(n, h)
     else:
-        def best_response(i, W):
+        def best_response(i, W, sp):
             pb = _own_problem(ob, i, W, lo, hi)
-            return minimise(pb, W[i], spec, prefix=causal_prefix(pb) if causal else None)
+            return minimise(pb, W[i], sp, prefix=causal_prefix(pb) if causal else None)
 
-        def sweep(_, carry):
-            V = carry[1]
-            W = V
-            if spec.solver == "jacobi":
-                W = jax.vmap(best_response, in_axes=(0, None))(jnp.arange(n), V)
-            else:  # gauss_seidel: in index order, each on the newest plans
-                for i in range(n):
-                    W = W.at[i].set(best_response(i, W))
-            return V, jnp.where(act, W, 0.0)
+        def sweeper(sp: PlanSpec):
+            def sweep(_, carry):
+                V = carry[1]
+                W = V
+                if sp.solver == "jacobi":
+                    W = jax.vmap(lambda i, W: best_response(i, W, sp), in_axes=(0, None))(jnp.arange(n), V)
+                else:  # gauss_seidel: in index order, each on the newest plans
+                    for i in range(n):
+                        W = W.at[i].set(best_response(i, W, sp))
+                return V, jnp.where(act, W, 0.0)
+            return sweep
 
-        # the nested iterations in a loop, not unrolled: one copy of the best responses to compile
-        prev, V = sweep(0, (prev, V)) if iters == 1 else jax.lax.fori_loop(0, iters, sweep, (prev, V))
+        def iterate(sp: PlanSpec, count: int, carry):
+            # the nested iterations in a loop, not unrolled: one copy of the best responses to compile
+            return sweeper(sp)(0, carry) if count == 1 else jax.lax.fori_loop(0, count, sweeper(sp), carry)
+
+        later = spec.after_first() if iters > 1 else None
+        if later is None:
+            prev, V = iterate(spec, iters, (prev, V))
+        else:  # the first iteration with every start, the later ones (from its plans) with their own settings
+            prev, V = iterate(later, iters - 1, iterate(spec, 1, (prev, V)))
     residual = jnp.max(jnp.abs(V - prev), axis=1)
 
     def report(i):

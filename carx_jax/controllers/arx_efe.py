@@ -125,14 +125,27 @@ class NestedConfig:
     """How coupled planning agents settle each other's plans (``agent.horizon`` > 1 or an iterative
     optimiser): ``jacobi`` (all best-respond to the previous iteration's plans), ``gauss_seidel``
     (in index order, each on the newest plans) or ``team`` (one minimisation of the summed J over
-    every plan); ``iters`` iterations of jacobi or gauss_seidel."""
+    every plan); ``iters`` iterations of jacobi or gauss_seidel. ``restarts`` and ``steps`` (default:
+    ``agent.opt``'s) set the best responses of the iterations after the first, which start from the
+    previous iteration's plan (then the other starts, up to ``restarts``) and run no race."""
 
     solver: str = "jacobi"
     iters: int = 3
+    restarts: int | None = None
+    steps: int | None = None
 
     def __post_init__(self):
         checks.choice("agent.nested.solver", self.solver, plan.SOLVERS)
         checks.int_at_least("agent.nested.iters", self.iters, 1)
+        if self.restarts is not None:
+            checks.int_between("agent.nested.restarts", self.restarts, 1, len(optimise.START_NAMES))
+        if self.steps is not None:
+            checks.int_at_least("agent.nested.steps", self.steps, 1)
+        for field in ("restarts", "steps"):
+            if getattr(self, field) is not None and self.solver == "team":
+                raise checks.ConfigError(f"agent.nested.{field}", getattr(self, field),
+                                         "applies to jacobi and gauss_seidel only (team has no nested iterations); "
+                                         "leave it null")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -220,7 +233,8 @@ class AgentConfig:
                                  restarts=self.opt.restarts, solver=self.nested.solver, iters=self.nested.iters,
                                  method=self.opt.method, learning_rate=self.opt.learning_rate,
                                  constraint=self.opt.constraint, barrier=tuple(self.opt.barrier),
-                                 line_search=self.opt.line_search, race=tuple(self.opt.race))
+                                 line_search=self.opt.line_search, race=tuple(self.opt.race),
+                                 later=(self.nested.restarts or 0, self.nested.steps or 0))
 
     @property
     def search(self) -> str:
