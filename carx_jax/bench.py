@@ -290,6 +290,18 @@ def main(argv=None) -> int:
                         help="only trace a warm run of each named condition preset (comma separated; name@N: chunks "
                              "of N) and rank its kernels with the source lines behind them (writes kernels.json)")
     parser.add_argument("--kernel-episodes", type=int, default=2000, help="episodes per condition of --kernels")
+    parser.add_argument("--gpu-report", action="store_true",
+                        help="only time the engine on this machine's GPU against the chunk size (one chunk per "
+                             "condition, 10^3 to 10^6 episodes; the paper's experiment and H = 5 planning); "
+                             "writes gpu.json")
+    parser.add_argument("--gpu-sizes", default="1000,10000,100000,1000000",
+                        help="--gpu-report: chunk sizes of the paper's experiment (comma separated, or none)")
+    parser.add_argument("--gpu-planning-sizes", default="1000,10000,100000",
+                        help="--gpu-report: chunk sizes of the H = 5 planning case (comma separated, or none)")
+    parser.add_argument("--gpu-max-s", type=float, default=60.0,
+                        help="--gpu-report: a case stops growing after a warm call longer than this (seconds)")
+    parser.add_argument("--allow-cpu", action="store_true",
+                        help="--gpu-report: run on the CPU when there is no GPU (to check the script)")
     parser.add_argument("--variant-episodes", type=int, default=10000,
                         help="episodes per condition of --plants, --optimizers and --horizon")
     args = parser.parse_args(argv)
@@ -308,6 +320,22 @@ def main(argv=None) -> int:
             bench_kernels.run(names, 200 if args.quick else args.kernel_episodes, pathlib.Path(args.out))
         except ConfigError as err:
             parser.error(f"--kernels: {err}")
+        return 0
+    if args.gpu_report:
+        from carx_jax import bench_gpu
+
+        try:
+            sizes = {"paper": bench_gpu.parse_sizes("1000,10000" if args.quick else args.gpu_sizes, "--gpu-sizes"),
+                     "planning": bench_gpu.parse_sizes("1000" if args.quick else args.gpu_planning_sizes,
+                                                       "--gpu-planning-sizes")}
+        except ValueError as err:
+            parser.error(str(err))
+        if not args.gpu_max_s > 0:
+            parser.error(f"--gpu-max-s: {args.gpu_max_s} is not a number of seconds > 0")
+        try:
+            bench_gpu.run(pathlib.Path(args.out), sizes, args.gpu_max_s, allow_cpu=args.allow_cpu)
+        except bench_gpu.NoGPU as err:
+            parser.error(f"--gpu-report: {err}")
         return 0
     if args.peer:
         from carx_jax import bench_peer

@@ -70,3 +70,49 @@ def test_the_float32_drift_compares_the_two_precisions_on_the_same_noise():
     assert worst["statistic"].split("/")[0] in ("coupled", "uncoupled") and worst["abs"] > 0
     assert math.isfinite(worst["float64"])
     assert row["diverged"] == {d: {"coupled": 0, "uncoupled": 0} for d in ("float64", "float32")}
+
+
+def test_the_gpu_report_refuses_a_machine_without_one_before_anything_runs(monkeypatch, tmp_path, capsys):
+    """``--gpu-report`` on a CPU: one clear line and no file, unless ``--allow-cpu``; bad sizes are named."""
+    monkeypatch.setattr(bench, "split_host_devices", lambda: None)
+    monkeypatch.setattr(bench, "first_and_warm", lambda *a, **k: pytest.fail("nothing may be timed"))
+    with pytest.raises(SystemExit):
+        bench.main(["--gpu-report", "--out", str(tmp_path)])
+    assert "--gpu-report: no GPU here: JAX's default backend is 'cpu'" in capsys.readouterr().err
+    for flag, value in (("--gpu-sizes", "1000,1e4"), ("--gpu-planning-sizes", "0"), ("--gpu-sizes", "")):
+        with pytest.raises(SystemExit):
+            bench.main(["--gpu-report", "--allow-cpu", flag, value, "--out", str(tmp_path)])
+        assert f"{flag}: " in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        bench.main(["--gpu-report", "--allow-cpu", "--gpu-max-s", "0", "--out", str(tmp_path)])
+    assert "--gpu-max-s: 0.0 is not a number of seconds > 0" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_the_gpu_report_times_each_chunk_size_and_stops_a_case_that_grows_too_slow(monkeypatch, tmp_path):
+    """bench_gpu.run (stubbed timing): one chunk per condition at each size, rows written after each, a
+    case's larger sizes skipped once a warm call passes max_s; a CPU check writes gpu_report_cpu.json,
+    never over a GPU's gpu.json."""
+    import json
+
+    from carx_jax import bench_gpu
+
+    calls = []
+
+    def fake(cfg, best_of=1, quick_s=5.0):
+        calls.append((cfg.episodes, cfg.mc.chunk_size, cfg.agent.horizon, cfg.mc.keep_trajectories))
+        return 2.0, cfg.episodes / 1000.0 * (100.0 if cfg.agent.horizon == 5 else 1.0)
+
+    monkeypatch.setattr(bench, "first_and_warm", fake)
+    (tmp_path / "gpu.json").write_text("a GPU's figures\n")
+    report = bench_gpu.run(tmp_path, {"paper": (1000, 10_000), "planning": (1000, 2000, 4000)}, max_s=150.0,
+                           allow_cpu=True)
+    assert calls == [(1000, 1000, 1, 0), (10_000, 10_000, 1, 0), (1000, 1000, 5, 0), (2000, 2000, 5, 0)]
+    assert (tmp_path / "gpu.json").read_text() == "a GPU's figures\n"
+    written = json.loads((tmp_path / "gpu_report_cpu.json").read_text())
+    assert written == json.loads(json.dumps(report)) and written["backend"] == "cpu"
+    rows = written["rows"]
+    assert [r["chunk_episodes"] for r in rows] == [1000, 10_000, 1000, 2000, 4000]
+    assert rows[1]["episodes"] == 20_000 and rows[1]["episodes_per_s"] == 20_000 / 10.0
+    assert rows[3]["warm_s"] == 200.0 and "skipped" not in rows[3]
+    assert rows[4]["skipped"] == "the chunk of 2000 took 200 s warm, over --gpu-max-s 150"
