@@ -286,6 +286,9 @@ def main(argv=None) -> int:
                              "writes horizon_target.json")
     parser.add_argument("--target-episodes", type=int, default=None,
                         help="episodes per condition of --horizon-target (default 10000, the target's)")
+    parser.add_argument("--target-overrides", default="",
+                        help="--horizon-target: config overrides added to the target's case (space separated, e.g. "
+                             "'agent.nested.steps=4'); the run then writes horizon_target_variant.json")
     parser.add_argument("--kernels", metavar="NAMES", default=None,
                         help="only trace a warm run of each named condition preset (comma separated; name@N: chunks "
                              "of N) and rank its kernels with the source lines behind them (writes kernels.json)")
@@ -349,7 +352,12 @@ def main(argv=None) -> int:
             200 if args.quick else bench_variants.TARGET_EPISODES)
         if episodes < 1:
             parser.error(f"--target-episodes: {episodes} is not an integer >= 1")
-        bench_variants.run_target(episodes, pathlib.Path(args.out))
+        from carx_jax.checks import ConfigError
+
+        try:
+            bench_variants.run_target(episodes, pathlib.Path(args.out), args.target_overrides.split())
+        except ConfigError as err:
+            parser.error(f"--target-overrides: {err}")
         return 0
     if args.plants or args.optimizers or args.horizon:
         from carx_jax import bench_variants

@@ -106,18 +106,22 @@ def _machine() -> dict:
             "jax": jax.__version__}
 
 
-def run_target(episodes: int, out: pathlib.Path) -> dict:
+def run_target(episodes: int, out: pathlib.Path, extra: list[str] | None = None) -> dict:
     """Issue 10's target work, once, in a new process (import and compilation included, the
     compilation cache off): H = 5 Newton with Jacobi x 3, ``episodes`` per condition. Writes
-    ``horizon_target.json``."""
-    overrides = dict(HORIZONS)[HORIZON_TARGET]
+    ``horizon_target.json``; with ``extra`` overrides (an opt-in speed setting, say) the same work
+    with them, judged against the same target and written to ``horizon_target_variant.json``, so the
+    defaults' file is kept."""
+    extra = list(extra or [])
+    overrides = list(dict(HORIZONS)[HORIZON_TARGET]) + extra
     cfg = _config(overrides, episodes)  # composed here too: a bad override fails before the long run
     n = episodes * len(cfg.conditions)
     print(f"carx-jax-bench --horizon-target on {jax.devices()[0]} ({os.cpu_count()} cores): {HORIZON_TARGET}, "
           f"{n} episodes in a new process (carx-jax {' '.join(overrides)} episodes={episodes} "
           "output.figures=false mc.compile_cache=off)", flush=True)
     seconds = new_process(list(overrides), episodes)
-    row = {"case": HORIZON_TARGET, "overrides": overrides, "conditions": list(cfg.condition_names),
+    case = HORIZON_TARGET + (f", {' '.join(extra)}" if extra else "")
+    row = {"case": case, "overrides": overrides, "conditions": list(cfg.condition_names),
            "steps": cfg.steps, "episodes_per_condition": episodes, "new_process_s": seconds,
            "episodes_per_s": n / seconds, "target_s": TARGET_SECONDS if episodes == TARGET_EPISODES else None}
     if row["target_s"] is None:
@@ -127,8 +131,9 @@ def run_target(episodes: int, out: pathlib.Path) -> dict:
                    + ("met" if seconds < TARGET_SECONDS else f"not met, {seconds / TARGET_SECONDS:.1f}x over"))
     print(f"  {n} episodes in {seconds:.1f} s, {n / seconds:,.0f} episodes/s; {verdict}", flush=True)
     result = {**_machine(), "horizon_target": row}
-    io.write_json(out / "horizon_target.json", json.loads(json.dumps(result)))
-    print(f"wrote {out / 'horizon_target.json'}")
+    name = "horizon_target_variant.json" if extra else "horizon_target.json"
+    io.write_json(out / name, json.loads(json.dumps(result)))
+    print(f"wrote {out / name}")
     return result
 
 

@@ -53,6 +53,19 @@ def test_the_horizon_target_runs_issue_10s_case_in_a_new_process(monkeypatch, tm
     with pytest.raises(SystemExit):
         bench.main(["--horizon-target", "--target-episodes", "0", "--out", str(tmp_path)])
     assert "--target-episodes: 0 is not an integer >= 1" in capsys.readouterr().err
+    # an opt-in speed setting judged against the same target, in a file of its own
+    before = (tmp_path / "horizon_target.json").read_bytes()
+    monkeypatch.setattr(bench_variants, "new_process", lambda over, n: runs.append((over, n)) or 162.0)
+    assert bench.main(["--horizon-target", "--target-overrides", "agent.nested.steps=4", "--out", str(tmp_path)]) == 0
+    assert runs[-1] == (["agent.optimizer=newton", "agent.horizon=5", "agent.nested.steps=4"], 10_000)
+    variant = json.loads((tmp_path / "horizon_target_variant.json").read_text())["horizon_target"]
+    assert variant["case"] == "H = 5, newton, jacobi x 3, agent.nested.steps=4" and variant["new_process_s"] == 162.0
+    assert (tmp_path / "horizon_target.json").read_bytes() == before
+    assert "not met, 2.7x over" in capsys.readouterr().out
+    count = len(runs)
+    with pytest.raises(SystemExit):
+        bench.main(["--horizon-target", "--target-overrides", "agent.nested.steps=0", "--out", str(tmp_path)])
+    assert "--target-overrides: agent.nested.steps" in capsys.readouterr().err and len(runs) == count
 
 
 def test_the_float32_drift_compares_the_two_precisions_on_the_same_noise():
