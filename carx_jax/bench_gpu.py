@@ -3,9 +3,11 @@
 On a machine with a GPU, each case below runs with ``mc.chunk_size`` = ``episodes`` (one chunk per
 condition, so the chunk size is the batch the device sees) at chunk sizes from 10^3 to 10^6
 episodes: a first call (compilation included), then the best of a few warm calls. Each row holds
-the warm episodes/s, the first call's seconds and the device's peak memory where the backend
-reports it. A case stops growing once a warm call takes more than ``max_s`` seconds (the rest of
-its sizes are listed as skipped, with why), so the report fits one command of a lent machine.
+the warm episodes/s, the first call's seconds and the device's peak memory so far where the backend
+reports it (each case runs its sizes from the smallest, so a case's largest row shows its own peak
+unless an earlier case's was larger). A case stops growing once a warm call takes more than
+``max_s`` seconds (the rest of its sizes are listed as skipped, with why), so the report fits one
+command of a lent machine.
 ``gpu.json`` is rewritten after every row: a run cut off keeps what it measured.
 
 The cases: the paper's experiment (one-step agents, the default config) and issue 10's planning
@@ -69,7 +71,8 @@ def file_name() -> str:
 
 
 def _peak_bytes() -> int | None:
-    """The first device's peak memory in use, where the backend keeps it (GPUs do; the CPU does not)."""
+    """The first device's peak memory in use since the process started, where the backend keeps it (GPUs
+    do; the CPU does not). It cannot be reset: a row's figure is its own peak or an earlier row's."""
     try:
         stats = jax.devices()[0].memory_stats()
     except Exception:  # noqa: BLE001 - a backend without statistics
@@ -120,9 +123,10 @@ def run(out: pathlib.Path, sizes: dict[str, tuple[int, ...]], max_s: float = MAX
             row = {"case": label, "overrides": over, "conditions": list(cfg.condition_names), "steps": cfg.steps,
                    "chunk_episodes": n, "episodes": total, "first_call_s": first, "warm_s": warm,
                    "episodes_per_s": total / warm, "episode_steps_per_s": total * cfg.steps / warm,
-                   "peak_bytes": _peak_bytes(), "wall_s": time.perf_counter() - t0}
+                   "peak_bytes_so_far": _peak_bytes(), "wall_s": time.perf_counter() - t0}
             rows.append(row)
-            peak = "" if row["peak_bytes"] is None else f", peak {row['peak_bytes'] / 2**30:.2f} GiB"
+            peak = row["peak_bytes_so_far"]
+            peak = "" if peak is None else f", peak so far {peak / 2**30:.2f} GiB"
             print(f"  {label}, chunk {n:>9,}: first call {first:7.2f} s, warm {warm:7.3f} s, "
                   f"{row['episodes_per_s']:12,.0f} episodes/s{peak}", flush=True)
             if warm > max_s:
