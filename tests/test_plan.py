@@ -604,22 +604,31 @@ def test_the_later_nested_iterations_run_their_own_settings_from_the_first_ones_
     fast = full._replace(later=(1, 4))
     later = fast.after_first()
     assert later == full._replace(restarts=1, steps=4) and full.after_first() is None
-    for _ in range(6):
-        ob = _coupled_objective(rng, n, h)
-        warm = jnp.asarray(rng.uniform(-1, 1, (n, h)))
-        run = jax.jit(lambda ob, warm, spec: plan.solve(ob, warm, spec, active, box, coupled=True), static_argnums=2)
-        got, info = run(ob, warm, fast)
-        first, _ = run(ob, warm, full._replace(iters=1))
-        second, _ = run(ob, first, later._replace(iters=1))
-        then, info2 = run(ob, first, later._replace(iters=2))
-        np.testing.assert_allclose(np.asarray(got), np.asarray(then), rtol=0, atol=1e-12)
-        np.testing.assert_allclose(np.asarray(info.nested_residual), np.asarray(info2.nested_residual), atol=1e-12)
+    batch = 6  # random coupled problems, solved together (one compilation per setting)
+    ob = jax.tree.map(lambda *x: jnp.stack(x), *[_coupled_objective(rng, n, h) for _ in range(batch)])
+    warm = jnp.asarray(rng.uniform(-1, 1, (batch, n, h)))
+    runs = {}
+
+    def run(ob, warm, spec, coupled=True):
+        if (spec, coupled) not in runs:
+            runs[spec, coupled] = jax.jit(jax.vmap(lambda o, w: plan.solve(o, w, spec, active, box, coupled=coupled)))
+        return runs[spec, coupled](ob, warm)
+
+    got, info = run(ob, warm, fast)
+    first, _ = run(ob, warm, full._replace(iters=1))
+    second, _ = run(ob, first, later._replace(iters=1))
+    then, info2 = run(ob, first, later._replace(iters=2))
+    np.testing.assert_allclose(np.asarray(got), np.asarray(then), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(info.nested_residual), np.asarray(info2.nested_residual), atol=1e-12)
+    assert np.max(np.abs(np.asarray(got) - np.asarray(first))) > 1e-6  # the later iterations do move the plans
+    for k in range(batch):
+        one = jax.tree.map(lambda x: x[k], ob)
         for i in range(n):  # the Jacobi best response from the first iteration's plans
-            pb = plan._own_problem(ob, i, first, *box)
-            assert float(problem.value(pb, second[i])) <= float(problem.value(pb, first[i])) + 1e-12
-        assert np.all(np.abs(np.asarray(got)) <= 1.0) and np.all(np.isfinite(np.asarray(got)))
+            pb = plan._own_problem(one, i, first[k], *box)
+            assert float(problem.value(pb, second[k, i])) <= float(problem.value(pb, first[k, i])) + 1e-12
+    assert np.all(np.abs(np.asarray(got)) <= 1.0) and np.all(np.isfinite(np.asarray(got)))
     # separate agents get one best response, with agent.opt's settings: the later ones change nothing
-    alone = [plan.solve(ob, warm, spec, active, box, coupled=False)[0] for spec in (full, fast)]
+    alone = [run(ob, warm, spec, coupled=False)[0] for spec in (full, fast)]
     assert np.array_equal(np.asarray(alone[0]), np.asarray(alone[1]))
 
 
