@@ -18,7 +18,6 @@ case (H = 5, projected Newton, Jacobi x 3) at smaller sizes. The same code runs 
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import pathlib
 import time
@@ -81,18 +80,17 @@ def _peak_bytes() -> int | None:
 
 
 def _config(overrides: list[str], chunk: int):
-    import carx_jax
+    """The case's config as the other benchmarks compose it, in one chunk of ``chunk`` episodes."""
+    from carx_jax.bench_variants import _config as composed
 
-    cfg = carx_jax.load_config(list(overrides) + [f"episodes={chunk}", f"mc.chunk_size={chunk}",
-                                                  "output.figures=false"])
-    return dataclasses.replace(cfg, mc=dataclasses.replace(cfg.mc, progress="off", keep_trajectories=0))
+    return composed(list(overrides) + [f"mc.chunk_size={chunk}"], chunk)
 
 
 def _report(rows: list[dict], sizes: dict[str, tuple[int, ...]], max_s: float) -> dict:
-    device = jax.devices()[0]
-    return {"backend": backend(), "device": str(device), "device_kind": getattr(device, "device_kind", None),
-            "devices": len(jax.devices()), "jax": jax.__version__, "max_s": max_s,
-            "sizes": {k: list(v) for k, v in sizes.items()}, "rows": rows}
+    from carx_jax.bench_variants import _machine
+
+    return {**_machine(), "backend": backend(), "device_kind": getattr(jax.devices()[0], "device_kind", None),
+            "max_s": max_s, "sizes": {k: list(v) for k, v in sizes.items()}, "rows": rows}
 
 
 def run(out: pathlib.Path, sizes: dict[str, tuple[int, ...]], max_s: float = MAX_S, allow_cpu: bool = False,
@@ -131,11 +129,11 @@ def run(out: pathlib.Path, sizes: dict[str, tuple[int, ...]], max_s: float = MAX
                   f"{row['episodes_per_s']:12,.0f} episodes/s{peak}", flush=True)
             if warm > max_s:
                 stopped[label] = f"the chunk of {n} took {warm:.3g} s warm, over --gpu-max-s {max_s:g}"
-        io.write_json(path, json.loads(json.dumps(_report(rows, sizes, max_s))))
-    if not plan:
-        io.write_json(path, json.loads(json.dumps(_report(rows, sizes, max_s))))
+        io.write_json(path, json.loads(json.dumps(_report(rows, sizes, max_s))))  # a cut-off run keeps its rows
+    report = _report(rows, sizes, max_s)
+    io.write_json(path, json.loads(json.dumps(report)))
     print(f"wrote {path}")
-    return _report(rows, sizes, max_s)
+    return report
 
 
 __all__ = ["SIZES", "PLANNING_SIZES", "CASES", "MAX_S", "NoGPU", "parse_sizes", "file_name", "run"]
