@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import carx_jax
-from carx_jax import ConfigError, episode, experiment, load_config, montecarlo
+from carx_jax import ConfigError, conditions, episode, experiment, load_config, montecarlo
 from carx_jax.engine import groups as engine_groups
 from carx_jax.plants import msd
 
@@ -264,19 +264,14 @@ def test_certainty_equivalence_and_caution_never_move_from_the_exact_zero_start(
 def preset_families() -> dict[str, list[str]]:
     """The condition presets of configs/condition that run on the default plant, by controller (the
     planning ARX-EFE presets apart), the families with two or more members."""
-    import pathlib
-
-    import yaml
-
     families: dict[str, list[str]] = {}
-    for path in sorted((pathlib.Path(carx_jax.__file__).parents[1] / "configs" / "condition").glob("*.yaml")):
-        data = yaml.safe_load(path.read_text())
+    for name in conditions.preset_names():
         try:
-            load_config([f"conditions=[{path.stem}]"])
+            cond = load_config([f"conditions=[{name}]"]).conditions[0]
         except ConfigError:  # a preset for another plant (pid_chain3: three masses)
             continue
-        planning = (data.get("settings") or {}).get("optimizer") in ("newton", "optax")
-        families.setdefault(data["controller"] + (" planning" if planning else ""), []).append(path.stem)
+        planning = cond.settings.get("optimizer") in ("newton", "optax")
+        families.setdefault(cond.controller + (" planning" if planning else ""), []).append(name)
     return {k: v for k, v in families.items() if len(v) > 1}
 
 
