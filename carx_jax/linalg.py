@@ -59,44 +59,55 @@ def apply(m: Array, v: Array) -> Array:
 # --------------------------------------------------------------------------- small dense factorisations
 
 
-def cholesky(m: Array, floor: Array | None = None) -> list[Array]:
-    """Columns of the lower Cholesky factor of the (P, P) matrix m, written out.
+def cholesky(m: list[list[Array]], floor: Array | None = None) -> list[list[Array]]:
+    """The lower Cholesky factor of a small symmetric matrix given entry by entry, written out.
+
+    ``m[i][j]`` (j <= i) is the lower triangle, each entry an array of the same shape (under ``vmap``,
+    one number per problem); the factor comes back the same way, ``L[i][j]`` for j <= i. Entry by
+    entry, not as (P, P) blocks: under ``vmap`` each entry is then one contiguous batch vector, and
+    XLA's CPU code reads it without striding through the batch's matrices (the projected Newton
+    iterations of the planner 1.2x faster than with the column blocks: docs/planning.md, Speed).
 
     ``floor`` given: a modified factorisation of an indefinite m (Gill-Murray style): each pivot
     is replaced by max(|pivot|, floor), so L L' is positive definite and a Newton direction is
     a descent direction; where m is safely positive definite nothing changes. Without it a
     non-positive pivot gives NaN.
     """
-    n = m.shape[-1]
-    idx = jnp.arange(n)
-    cols: list[Array] = []
+    n = len(m)
+    L: list[list[Array]] = [[None] * (i + 1) for i in range(n)]
     for j in range(n):
-        col = m[:, j]
+        col = [m[i][j] for i in range(j, n)]  # column j from the diagonal down
         for k in range(j):
-            col = col - cols[k] * cols[k][j]
-        piv = col[j]
-        if floor is not None:
-            piv = jnp.maximum(jnp.abs(piv), floor)
+            col = [col[r] - L[j + r][k] * L[j][k] for r in range(len(col))]
+        piv = col[0] if floor is None else jnp.maximum(jnp.abs(col[0]), floor)
         root = jnp.sqrt(piv)
-        cols.append(jnp.where(idx > j, col / root, jnp.where(idx == j, root, 0.0)))
-    return cols
+        L[j][j] = root
+        for r in range(1, len(col)):
+            L[j + r][j] = col[r] / root
+    return L
 
 
-def cho_solve(cols: list[Array], b: Array) -> Array:
-    """(L L')^-1 b from :func:`cholesky`'s columns."""
-    n = len(cols)
-    y, rem = [], b
+def cho_solve(L: list[list[Array]], b: list[Array]) -> list[Array]:
+    """(L L')^-1 b from :func:`cholesky`'s factor, entry by entry (b and the result: one array per entry)."""
+    n = len(L)
+    y, rem = [], list(b)
     for j in range(n):
-        yj = rem[j] / cols[j][j]
+        yj = rem[j] / L[j][j]
         y.append(yj)
-        rem = rem - yj * cols[j]
-    x = [None] * n
+        for i in range(j + 1, n):
+            rem[i] = rem[i] - yj * L[i][j]
+    x: list[Array] = [None] * n
     for j in reversed(range(n)):
         acc = y[j]
         for k in range(j + 1, n):
-            acc = acc - cols[j][k] * x[k]
-        x[j] = acc / cols[j][j]
-    return jnp.stack(x)
+            acc = acc - L[k][j] * x[k]
+        x[j] = acc / L[j][j]
+    return x
+
+
+def lower(m: Array) -> list[list[Array]]:
+    """The lower triangle of a (P, P) matrix entry by entry, as :func:`cholesky` takes it."""
+    return [[m[i, j] for j in range(i + 1)] for i in range(m.shape[-1])]
 
 
 def ldl_solve(m: Array, b: Array) -> Array:
@@ -125,4 +136,4 @@ def ldl_solve(m: Array, b: Array) -> Array:
     return jnp.stack(x)
 
 
-__all__ = ["dot", "matvec", "sum_axis", "prod_axis", "apply", "cholesky", "cho_solve", "ldl_solve"]
+__all__ = ["dot", "matvec", "sum_axis", "prod_axis", "apply", "cholesky", "cho_solve", "lower", "ldl_solve"]

@@ -183,17 +183,46 @@ def test_the_line_search_choice_is_the_first_minimum():
     assert int(optimise.first_minimum(jnp.asarray([jnp.nan, 5.0, 4.0, 4.0]))) == 2
 
 
+def _solve_entries(m, b, floor=None):
+    """linalg.cholesky and cho_solve, entry by entry, on a NumPy matrix and right-hand side."""
+    L = linalg.cholesky(linalg.lower(jnp.asarray(m)), None if floor is None else jnp.asarray(floor))
+    return L, np.asarray(jnp.stack(linalg.cho_solve(L, [jnp.asarray(x) for x in b])))
+
+
 def test_modified_cholesky_solves_and_makes_a_descent_direction(rng):
     a = rng.standard_normal((6, 6))
     spd = a @ a.T + 0.5 * np.eye(6)
     b = rng.standard_normal(6)
-    np.testing.assert_allclose(np.asarray(linalg.cho_solve(linalg.cholesky(jnp.asarray(spd)), jnp.asarray(b))),
-                               np.linalg.solve(spd, b), rtol=1e-10)
+    L, x = _solve_entries(spd, b)
+    np.testing.assert_allclose(x, np.linalg.solve(spd, b), rtol=1e-10)
+    dense = np.array([[float(L[i][j]) if j <= i else 0.0 for j in range(6)] for i in range(6)])
+    np.testing.assert_allclose(dense, np.linalg.cholesky(spd), rtol=1e-12, atol=1e-14)
+    _, same = _solve_entries(spd, b, floor=1e-12)  # a floor below every pivot changes nothing
+    assert np.array_equal(same, x)
     indefinite = (a + a.T) / 2
     assert np.linalg.eigvalsh(indefinite).min() < 0
-    assert np.isnan(np.asarray(linalg.cho_solve(linalg.cholesky(jnp.asarray(indefinite)), jnp.asarray(b)))).any()
-    d = np.asarray(linalg.cho_solve(linalg.cholesky(jnp.asarray(indefinite), jnp.asarray(1e-8)), jnp.asarray(b)))
+    assert np.isnan(_solve_entries(indefinite, b)[1]).any()
+    d = _solve_entries(indefinite, b, floor=1e-8)[1]
     assert np.all(np.isfinite(d)) and float(d @ b) > 0  # -d descends along -grad = -b
+
+
+def test_the_entrywise_cholesky_gives_each_problem_its_own_bits_under_vmap(rng):
+    """Entry by entry under vmap (one contiguous batch vector per entry): each problem's solution is the
+    one it gets alone, to the bit, and NumPy's to round-off, modified pivots included."""
+    a = rng.standard_normal((64, 5, 5))
+    m = a @ a.transpose(0, 2, 1) + 0.1 * np.eye(5)
+    m[::4] = (a[::4] + a[::4].transpose(0, 2, 1)) / 2  # every fourth indefinite
+    b = rng.standard_normal((64, 5))
+    floor = 1e-3
+    batched = jax.jit(jax.vmap(lambda mm, bb: jnp.stack(linalg.cho_solve(
+        linalg.cholesky(linalg.lower(mm), jnp.asarray(floor)), [bb[i] for i in range(5)]))))
+    out = np.asarray(batched(jnp.asarray(m), jnp.asarray(b)))
+    for k in (0, 1, 4, 63):
+        alone = np.asarray(batched(jnp.asarray(m[k:k + 1]), jnp.asarray(b[k:k + 1])))[0]
+        assert np.array_equal(alone, out[k])
+    spd = np.arange(64) % 4 != 0
+    np.testing.assert_allclose(out[spd], np.linalg.solve(m[spd], b[spd][..., None])[..., 0], rtol=1e-9, atol=1e-12)
+    assert np.all(np.isfinite(out)) and np.all(np.einsum("ki,ki->k", out, b) > 0)
 
 
 def test_the_pivot_floor_is_the_largest_diagonal_entry_exactly(rng):

@@ -122,10 +122,12 @@ def newton(pb: Problem, v0: Array, steps: int, line_search: int = LINE_SEARCH, g
         grad, hess = gram_grad_hess(pb, gm, v, prefix)
         held = ((v <= pb.lo) & (grad > 0)) | ((v >= pb.hi) & (grad < 0))
         free = ~held
-        m = jnp.where(free[:, None] & free[None, :], hess, jnp.eye(v.shape[0], dtype=v.dtype))
-        floor = pivot_floor([hess[i, i] for i in range(v.shape[0])])
-        direction = cho_solve(cholesky(m, floor), jnp.where(free, grad, 0.0))
-        direction = jnp.where(free, direction, grad)
+        p = v.shape[0]
+        # the held variables' rows and columns replaced by the identity's, entry by entry (linalg.cholesky)
+        m = [[jnp.where(free[i] & free[j], hess[i, j], 1.0 if i == j else 0.0) for j in range(i + 1)] for i in range(p)]
+        floor = pivot_floor([hess[i, i] for i in range(p)])
+        rhs = [jnp.where(free[i], grad[i], 0.0) for i in range(p)]
+        direction = jnp.where(free, jnp.stack(cho_solve(cholesky(m, floor), rhs)), grad)
         trial = jnp.clip(v[None, :] - steps_sizes[:, None] * direction[None, :], pb.lo, pb.hi)
         scores = jax.vmap(lambda t: gram_value(pb, gm, t, prefix))(trial)
         return lowest(scores, trial)[1]
