@@ -13,7 +13,9 @@ steps, 120 substeps, both conditions on common noise):
 * with ``--peer`` only: the Numba peers of the engine's algorithm (:mod:`carx_jax.peer`, the exact
   and the fast kernel), checked against the engine and timed beside it (``peer.json``);
 * cost against the number of steps; each condition preset alone (``--conditions``); the peak
-  resident memory.
+  resident memory;
+* with ``--newton`` only: the planner's Newton iterations alone, on one core, against the core's
+  float64 peak (:mod:`carx_jax.bench_newton`, ``newton.json``).
 
 Writes ``bench.json`` and ``bench.png`` into ``--out`` (default ``results/bench``).
 """
@@ -289,6 +291,11 @@ def main(argv=None) -> int:
     parser.add_argument("--target-overrides", default="",
                         help="--horizon-target: config overrides added to the target's case (space separated, e.g. "
                              "'agent.nested.steps=4'); the run then writes horizon_target_variant.json")
+    parser.add_argument("--newton", action="store_true",
+                        help="only time the planner's Newton iterations alone on 512 random causal problems (H = 5), "
+                             "one core, with XLA's operation count and a float64 matrix product's speed beside it "
+                             "(a new process; writes newton.json)")
+    parser.add_argument("--newton-problems", type=int, default=512, help="problems per call of --newton")
     parser.add_argument("--kernels", metavar="NAMES", default=None,
                         help="only trace a warm run of each named condition preset (comma separated; name@N: chunks "
                              "of N) and rank its kernels with the source lines behind them (writes kernels.json)")
@@ -308,6 +315,12 @@ def main(argv=None) -> int:
     parser.add_argument("--variant-episodes", type=int, default=10000,
                         help="episodes per condition of --plants, --optimizers and --horizon")
     args = parser.parse_args(argv)
+    if args.newton:
+        if args.newton_problems < 1:
+            parser.error(f"--newton-problems: {args.newton_problems} is not an integer >= 1")
+        from carx_jax import bench_newton
+
+        return bench_newton.run_in_new_process(pathlib.Path(args.out), 32 if args.quick else args.newton_problems)
     if args.kernels is not None:
         from carx_jax import bench_kernels
 

@@ -129,3 +129,49 @@ def test_the_gpu_report_times_each_chunk_size_and_stops_a_case_that_grows_too_sl
     assert rows[1]["episodes"] == 20_000 and rows[1]["episodes_per_s"] == 20_000 / 10.0
     assert rows[3]["warm_s"] == 200.0 and "skipped" not in rows[3]
     assert rows[4]["skipped"] == "the chunk of 2000 took 200 s warm, over --gpu-max-s 150"
+
+
+def test_the_newton_bench_refuses_bad_sizes_before_anything_runs(monkeypatch, tmp_path, capsys):
+    from carx_jax import bench_newton
+
+    monkeypatch.setattr(bench_newton, "run_in_new_process", lambda *a: pytest.fail("ran"))
+    with pytest.raises(SystemExit):
+        bench.main(["--newton", "--newton-problems", "0", "--out", str(tmp_path)])
+    assert "--newton-problems: 0 is not an integer >= 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        bench_newton.main(["--rounds", "0", "--out", str(tmp_path)])
+    assert "--rounds: 0 is not an integer >= 1" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
+def test_the_newton_bench_sets_one_host_device_and_keeps_other_flags():
+    from carx_jax import bench_newton
+
+    env = {"XLA_FLAGS": "--xla_cpu_enable_fast_math=false --xla_force_host_platform_device_count=2"}
+    bench_newton._one_device(env)
+    assert env["XLA_FLAGS"].split() == ["--xla_cpu_enable_fast_math=false", "--xla_force_host_platform_device_count=1"]
+    env = {}
+    bench_newton._one_device(env)
+    assert env["XLA_FLAGS"] == "--xla_force_host_platform_device_count=1"
+
+
+def test_the_newton_bench_times_the_planners_own_minimisation(tmp_path):
+    """bench_newton.measure on a few problems: the problems are causal (step t holds the first t + 1
+    controls only), and the figures are consistent (the iterations cost time and operations; GFlop/s is
+    their ratio, the share its ratio to the matrix product's)."""
+    import numpy as np
+
+    from carx_jax import bench_newton
+
+    pb, warm = bench_newton.random_problems(4, 5, 7, seed=1)
+    later = np.arange(5)[None, :] > np.arange(5)[:, None]
+    assert np.all(np.asarray(pb.g)[:, :, later] == 0) and np.all(np.asarray(pb.F)[:, :, later[:, None, :]
+                                                                                     .repeat(7, 1)] == 0)
+    assert np.any(np.asarray(pb.g)[:, :, ~later] != 0) and warm.shape == (4, 5)
+    r = bench_newton.measure(problems=4, rounds=2)
+    assert r["problems"] == 4 and r["horizon"] == 5 and r["restarts"] == 6 and r["newton_steps"] == 10
+    assert r["flops_per_problem_iteration"] > 100 and r["matmul_gflops"] > 0
+    assert r["call_s"]["best"] > 0 and r["no_iterations_s"]["best"] > 0
+    per = r["ns_per_problem_iteration"]
+    assert r["gflops"] == pytest.approx(r["flops_per_problem_iteration"] / per)
+    assert r["share_of_matmul"] == pytest.approx(r["gflops"] / r["matmul_gflops"])
