@@ -95,6 +95,8 @@ agent:
   nested:
     solver: jacobi
     iters: 3
+    restarts: null
+    steps: null
   efe_terms:
     goal: true
     variance: true
