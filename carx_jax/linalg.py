@@ -65,8 +65,8 @@ def cholesky(m: list[list[Array]], floor: Array | None = None) -> list[list[Arra
     ``m[i][j]`` (j <= i) is the lower triangle, each entry an array of the same shape (under ``vmap``,
     one number per problem); the factor comes back the same way, ``L[i][j]`` for j <= i. Entry by
     entry, not as (P, P) blocks: under ``vmap`` each entry is then one contiguous batch vector, and
-    XLA's CPU code reads it without striding through the batch's matrices (the projected Newton
-    iterations of the planner 1.2x faster than with the column blocks: docs/planning.md, Speed).
+    XLA's CPU code reads it without striding through the batch's matrices (the planner's Newton
+    iterations alone 1.2x faster on one core than with masked column blocks: docs/planning.md, Speed).
 
     ``floor`` given: a modified factorisation of an indefinite m (Gill-Murray style): each pivot
     is replaced by max(|pivot|, floor), so L L' is positive definite and a Newton direction is
