@@ -68,6 +68,17 @@ def _flops(compiled) -> float:
     return float(cost.get("flops", float("nan")))
 
 
+def per_iteration(with_s: float, without_s: float, count: int) -> float:
+    """Seconds per problem-iteration from the best call with the iterations and the best without them.
+
+    Raises ValueError where the calls with the iterations were no slower than those without: the batch
+    is then too small for the timer and the clock's noise, and a ratio of two noises is no figure."""
+    if not with_s > without_s:
+        raise ValueError(f"the calls with the Newton iterations ({with_s:.3g} s) were no slower than those without "
+                         f"them ({without_s:.3g} s): too little work to time; use --problems of 64 or more")
+    return (with_s - without_s) / count
+
+
 def measure(problems: int = 512, horizon: int = 5, dim: int = 7, seed: int = 0, rounds: int = ROUNDS) -> dict:
     """Time the planner's Newton iterations on ``problems`` random causal problems (see the module)."""
     import jax
@@ -96,7 +107,7 @@ def measure(problems: int = 512, horizon: int = 5, dim: int = 7, seed: int = 0, 
             times[k].append(time.perf_counter() - t)
     count = problems * spec.restarts * spec.steps  # problem-iterations of one call
     best = {k: min(v) for k, v in times.items()}
-    per_iteration_s = (best[spec.steps] - best[0]) / count
+    per_iteration_s = per_iteration(best[spec.steps], best[0], count)
     flops = (_flops(programs[spec.steps]) - _flops(programs[0])) / count
     a = jnp.asarray(np.random.default_rng(seed).standard_normal((MATMUL_SIZE, MATMUL_SIZE)))
     product = jax.jit(lambda x: x @ x)
@@ -132,7 +143,11 @@ def main(argv=None) -> int:
             parser.error(f"--{name}: {getattr(args, name)} is not an integer >= 1")
     core = _pin_one_core()
     _one_device()
-    result = measure(args.problems, rounds=args.rounds)
+    try:
+        result = measure(args.problems, rounds=args.rounds)
+    except ValueError as err:  # nothing is written
+        print(f"carx-jax-bench --newton: {err}", file=sys.stderr, flush=True)
+        return 2
     result["pinned_core"] = core
     from carx_jax import io
 

@@ -175,3 +175,25 @@ def test_the_newton_bench_times_the_planners_own_minimisation(tmp_path):
     per = r["ns_per_problem_iteration"]
     assert r["gflops"] == pytest.approx(r["flops_per_problem_iteration"] / per)
     assert r["share_of_matmul"] == pytest.approx(r["gflops"] / r["matmul_gflops"])
+
+
+def test_the_newton_bench_refuses_a_time_too_small_to_measure(monkeypatch, tmp_path, capsys):
+    """Where the calls with the iterations were no slower than those without, there is no figure to give:
+    a clear error, and newton.json is neither written nor overwritten."""
+    from carx_jax import bench_newton
+
+    assert bench_newton.per_iteration(3.0, 1.0, 4) == pytest.approx(0.5)
+    for with_s in (1.0, 0.9):
+        with pytest.raises(ValueError, match="no slower than those without"):
+            bench_newton.per_iteration(with_s, 1.0, 4)
+
+    def too_fast(*a, **k):
+        return bench_newton.per_iteration(1.0, 1.0, 4)
+
+    monkeypatch.setattr(bench_newton, "measure", too_fast)
+    monkeypatch.setattr(bench_newton, "_pin_one_core", lambda: None)
+    monkeypatch.setattr(bench_newton, "_one_device", lambda: None)
+    (tmp_path / "newton.json").write_text("{}")
+    assert bench_newton.main(["--out", str(tmp_path)]) == 2
+    assert "use --problems of 64 or more" in capsys.readouterr().err
+    assert (tmp_path / "newton.json").read_text() == "{}"
