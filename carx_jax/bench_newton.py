@@ -4,8 +4,10 @@ The planning agents' time is nearly all in :func:`carx_jax.agent.optimise.minimi
 Newton from several starts). This measures it apart from the episode loop, where the VM's noise
 is smallest: a batch of random causal problems (one agent's own problem at horizon H: step t
 depends on the plan's first t + 1 controls), ``jit(vmap(minimise))`` with the planner's default
-settings, the best and median of alternating warm calls with ``steps`` iterations and with none
-(the difference is the iterations' own time), XLA's count of floating-point operations per
+settings, compiled with the options the engine gives the planner's runs
+(:data:`carx_jax.agent.plan.CPU_COMPILE_OPTIONS`), the best and median of alternating warm calls
+with ``steps`` iterations and with none (the difference is the iterations' own time), XLA's count
+of floating-point operations per
 problem-iteration (its cost analysis, the same difference), and a float64 matrix product on the
 same core as the reference for what the core can do. It runs in a process of its own pinned to
 one core (where the OS allows it), so that XLA's threads cannot spread over the host.
@@ -88,6 +90,8 @@ def measure(problems: int = 512, horizon: int = 5, dim: int = 7, seed: int = 0, 
     import numpy as np
 
     from carx_jax.agent.optimise import PlanSpec, minimise
+    from carx_jax.agent.plan import CPU_COMPILE_OPTIONS
+    from carx_jax.engine.program import compile_run
     from carx_jax.agent.problem import causal_prefix
 
     pb, warm = random_problems(problems, horizon, dim, seed)
@@ -96,8 +100,9 @@ def measure(problems: int = 512, horizon: int = 5, dim: int = 7, seed: int = 0, 
     programs = {}
     for steps in (spec.steps, 0):
         one = spec._replace(steps=steps)
-        programs[steps] = jax.jit(jax.vmap(lambda p, w, one=one: minimise(p, w, one, prefix=prefix))).lower(
-            pb, warm).compile()
+        low = jax.jit(jax.vmap(lambda p, w, one=one: minimise(p, w, one, prefix=prefix))).lower(pb, warm)
+        # compiled as the engine compiles the planner's runs (its CPU options)
+        programs[steps] = compile_run(low, CPU_COMPILE_OPTIONS, jax.devices()[0].platform)
         programs[steps](pb, warm).block_until_ready()
     times: dict = {k: [] for k in programs}
     for _ in range(rounds):

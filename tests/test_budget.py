@@ -2,7 +2,6 @@
 
 import dataclasses
 import os
-import resource
 import subprocess
 import sys
 
@@ -101,9 +100,9 @@ def test_auto_chunk_is_the_smallest_that_the_conditions_controllers_declare():
         del controllers.REGISTRY["x"]
 
 
-def _cli(tmp_path, *args):
+def _cli(tmp_path, *args, wrap=()):
     env = {**os.environ, "JAX_LOG_COMPILES": "1"}
-    return subprocess.run([sys.executable, "-m", "carx_jax.cli", f"hydra.run.dir={tmp_path / 'run'}",
+    return subprocess.run([*wrap, sys.executable, "-m", "carx_jax.cli", f"hydra.run.dir={tmp_path / 'run'}",
                            "mc.compile_cache=off", "output.figures=false", *args], cwd=tmp_path, env=env,
                           capture_output=True, text=True, timeout=600)
 
@@ -111,11 +110,16 @@ def _cli(tmp_path, *args):
 @pytest.mark.slow
 def test_a_huge_chunk_size_with_few_episodes_runs_small(tmp_path):
     """Before the cap, episodes=20 mc.chunk_size=200000 padded the chunk to 200 000 episodes (72 s, 12.9 GB)."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    out = _cli(tmp_path, "episodes=20", "mc.chunk_size=200000")
+    # the run's own peak: measured by a parent of its own (this process's RUSAGE_CHILDREN is the largest
+    # of every child it ever had, and an earlier test's bigger run would be read as this one's)
+    peak = tmp_path / "peak_kib"
+    wrap = ("import resource, subprocess, sys; r = subprocess.run(sys.argv[2:]); "
+            "open(sys.argv[1], 'w').write(str(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)); "
+            "sys.exit(r.returncode)")
+    out = _cli(tmp_path, "episodes=20", "mc.chunk_size=200000", wrap=(sys.executable, "-c", wrap, str(peak)))
     assert out.returncode == 0, out.stderr
-    peak_mib = max(before, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024
-    assert peak_mib < 1500, peak_mib  # a 24-episode chunk, not a 200 000-episode one
+    peak_mib = int(peak.read_text()) / 1024
+    assert 100 < peak_mib < 1500, peak_mib  # a 24-episode chunk, not a 200 000-episode one
     assert (tmp_path / "run" / "summary.json").is_file()
 
 

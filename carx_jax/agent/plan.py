@@ -40,6 +40,12 @@ from carx_jax.types import Array
 
 SOLVERS = ("jacobi", "gauss_seidel", "team")
 
+#: XLA options the planner's programs compile with on a CPU (the controller's ``compile_options``):
+#: XLA's older loop emitters instead of its MLIR fusion emitters generate the kernels. The same
+#: arithmetic, fused into other kernels, so the plans move at round-off; 1.1-1.2x faster warm at
+#: H = 5 (docs/planning.md, Speed). The one-step agents gain nothing warm and keep XLA's default.
+CPU_COMPILE_OPTIONS = (("xla_cpu_use_fusion_emitters", False),)
+
 
 # --------------------------------------------------------------------------- the agents' problems
 
@@ -191,4 +197,5 @@ def shifted(plan: Array) -> Array:
     return jnp.concatenate([plan[:, 1:], plan[:, -1:]], axis=1)
 
 
-__all__ = ["SOLVERS", "Objective", "PlanInfo", "solve", "affine_regressors", "objective", "shifted", "team_problem"]
+__all__ = ["CPU_COMPILE_OPTIONS", "SOLVERS",
+           "Objective", "PlanInfo", "solve", "affine_regressors", "objective", "shifted", "team_problem"]

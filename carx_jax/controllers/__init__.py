@@ -20,7 +20,9 @@ compiled program, side by side, with their params stacked (the coupled and the
 uncoupled ARX-EFE agents share one). ``summary_fields`` are the ``info`` fields
 averaged per episode (``mean_<field>``) and per step (with 95% bands). A
 factory may declare ``info``'s field shapes (saves tracing ``step`` once to learn
-them; a test checks the declaration against the trace).
+them; a test checks the declaration against the trace), and XLA compile options
+for its program on a CPU (``compile_options``: how XLA generates the code, which
+can move results at round-off, never what is computed).
 """
 
 from __future__ import annotations
@@ -40,6 +42,10 @@ class Controller(NamedTuple):
     summary_fields: tuple[str, ...] = ()
     uses_key: bool = False
     info: dict | None = None  # optional: the info fields' shapes of one step (jax.ShapeDtypeStruct), else traced
+    # XLA compile options of the time-scan program on a CPU, as (name, value) pairs: code generation only,
+    # measured faster for this controller (ignored on other platforms, and dropped with a warning where
+    # the installed XLA does not know one)
+    compile_options: tuple[tuple[str, Any], ...] = ()
 
 
 @dataclasses.dataclass(frozen=True)

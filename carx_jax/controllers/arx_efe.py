@@ -441,7 +441,8 @@ def build(settings: AgentConfig, ctx: controllers.Context) -> controllers.Contro
                                   layout=(spec, ctx.steps, ctx.dtype, tuple(drives), n_inputs,
                                           pspec if planning else None, nested),
                                   summary_fields=("surprise",),
-                                  info={f: field for f in (PlanStepInfo if planning else Info)._fields})
+                                  info={f: field for f in (PlanStepInfo if planning else Info)._fields},
+                                  compile_options=plan.CPU_COMPILE_OPTIONS if planning else ())
 
 
 def _chunk_size(settings: AgentConfig) -> int:

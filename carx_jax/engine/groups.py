@@ -43,7 +43,7 @@ class Group(NamedTuple):
     def key(self) -> Any:
         """Everything about the group that decides its compiled program."""
         return (self.names, self.controller.name, self.controller.layout, self.controller.summary_fields,
-                self.controller.uses_key, self.stacked)
+                self.controller.uses_key, self.controller.compile_options, self.stacked)
 
 
 def build_controllers(cfg: ExperimentConfig) -> dict[str, controllers.Controller]:
@@ -58,7 +58,8 @@ def _same(leaves: list) -> bool:
 
 def layout_keys(cfg: ExperimentConfig) -> list[tuple]:
     """What decides each condition's compiled code, in order (host-side: nothing is traced)."""
-    return [(name, c.name, c.layout, c.summary_fields, c.uses_key) for name, c in build_controllers(cfg).items()]
+    return [(name, c.name, c.layout, c.summary_fields, c.uses_key, c.compile_options)
+            for name, c in build_controllers(cfg).items()]
 
 
 def make_groups(cfgs: list[ExperimentConfig], built: list[dict] | None = None) -> list[Group]:
@@ -68,7 +69,7 @@ def make_groups(cfgs: list[ExperimentConfig], built: list[dict] | None = None) -
     built = [build_controllers(cfg) for cfg in cfgs] if built is None else built
     order: dict[Any, list[str]] = {}
     for name, ctrl in built[0].items():
-        order.setdefault((ctrl.name, ctrl.layout), []).append(name)
+        order.setdefault((ctrl.name, ctrl.layout, ctrl.compile_options), []).append(name)
     groups = []
     for names in order.values():
         per_job = [[b[n].params for n in names] for b in built]  # [job][condition] -> params pytree

@@ -12,7 +12,8 @@
   per-step sums in episode order, on the device
   (:func:`~carx_jax.engine.tally.fold_steps`).
 
-Separate programs compile side by side (:func:`compile_programs`); nothing but
+A group's run compiles with its controller's ``compile_options`` on a CPU
+(:func:`compile_run`). Separate programs compile side by side (:func:`compile_programs`); nothing but
 the episode ids crosses to the device. With ``jobs > 0`` (a vectorised sweep)
 every input but the noise carries a leading axis of that many sweep values.
 """
@@ -20,6 +21,7 @@ every input but the noise carries a leading axis of that many sweep values.
 from __future__ import annotations
 
 import concurrent.futures
+import logging
 from typing import Any, NamedTuple
 
 import jax
@@ -129,6 +131,34 @@ def program_functions(plant: plants.Plant, groups: list[Group], steps: int, dtyp
     )
 
 
+log = logging.getLogger("carx_jax.montecarlo")
+_UNKNOWN_OPTIONS: set = set()  # compile options the installed XLA refused (warned once each)
+
+
+def compile_run(lowered, options: tuple, platform: str):
+    """A group's lowered run compiled with its controller's ``compile_options`` where ``platform`` is
+    ``cpu`` (the options are XLA's CPU code generation; another platform compiles as it would).
+
+    An option the installed XLA does not know (XLA renames and retires its flags between versions)
+    is dropped with one warning: the program then computes the same with XLA's default code, which
+    may differ at round-off and be slower. Other errors are raised."""
+    wanted = {k: v for k, v in options if k not in _UNKNOWN_OPTIONS} if platform == "cpu" else {}
+    while wanted:
+        try:
+            return lowered.compile(wanted)
+        except Exception as err:  # noqa: BLE001 - jaxlib's error type has moved between versions
+            refused = [k for k in wanted if f"'{k}'" in str(err) and "No such compile option" in str(err)]
+            if not refused:
+                raise
+            for k in refused:
+                _UNKNOWN_OPTIONS.add(k)
+                del wanted[k]
+                log.warning("this XLA has no compile option %r (jax %s): the program compiles without it, "
+                            "with the same arithmetic in XLA's default code (results may differ at round-off)",
+                            k, jax.__version__)
+    return lowered.compile()
+
+
 _COMPILED: dict = {}  # the most recent compiled programs, oldest first
 _KEEP_COMPILED = 16
 
@@ -156,6 +186,7 @@ def compile_programs(plant: plants.Plant, groups: list[Group], steps: int, dtype
         seed = jax.ShapeDtypeStruct((), jnp.uint32)
         ids = jax.ShapeDtypeStruct((batch,), jnp.uint32)
         n_real = jax.ShapeDtypeStruct((), jnp.int32)
+        platform = jax.local_devices()[0].platform
         with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
             prepare_low = prog.prepare.lower(pp)
             prepare = pool.submit(prepare_low.compile)
@@ -166,7 +197,8 @@ def compile_programs(plant: plants.Plant, groups: list[Group], steps: int, dtype
                 low = run.lower(pp, prepare_low.out_info, g.params, goal, noise_low.out_info, tol, n_real)
                 out = low.out_info
                 folds.append(pool.submit(fold.lower(acc, out.records, out.valid).compile))
-                runs.append(low.compile() if len(groups) == 1 else pool.submit(low.compile))
+                job = (low, g.controller.compile_options, platform)
+                runs.append(compile_run(*job) if len(groups) == 1 else pool.submit(compile_run, *job))
             runs = [r if not isinstance(r, concurrent.futures.Future) else r.result() for r in runs]
             _COMPILED[key] = Programs(prepare.result(), noise.result(), tuple(runs), tuple(f.result() for f in folds))
         while len(_COMPILED) > _KEEP_COMPILED:
