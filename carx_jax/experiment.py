@@ -54,7 +54,7 @@ def compile_cache(setting: str) -> str | None:
 def check_folder(folder: str | os.PathLike, cfg: ExperimentConfig) -> str | None:
     """Why ``folder`` cannot take a run of ``cfg`` (another config's run, another process), or None."""
     folder = pathlib.Path(folder)
-    runfolder.check_folder(folder, cfg)  # raises RunFolderError for another config
+    runfolder.check(folder, cfg)  # raises RunFolderError for another config, or chunks of other code
     busy = io.folder_holder(folder)
     if busy:
         return f"{folder} is in use by another carx-jax run ({busy}); wait for it to finish or use another folder"

@@ -63,9 +63,11 @@ def run_in_session(cfgs: list[ExperimentConfig], run_dirs: list, *, vectorize: b
     cfg = plan.cfg
     if cfg.dtype == "float32":
         log.warning(FLOAT32_WARNING)
-    for c, d in zip(cfgs, run_dirs):
-        if d is not None:
-            runfolder.prepare(d, c)
+    folders = [(c, d) for c, d in zip(cfgs, run_dirs) if d is not None]
+    for c, d in folders:  # every folder checked before any is claimed
+        runfolder.check(d, c)
+    for c, d in folders:
+        runfolder.prepare(d, c)
     jobs = [Job(c, d, plan) for c, d in zip(cfgs, run_dirs)]
     size, n_chunks = plan.size, plan.n_chunks
     progress = Progress(cfg.episodes, cfg.mc.progress, cfg.mc.log_every_s)

@@ -17,6 +17,7 @@ import subprocess
 import sys
 import textwrap
 
+import numpy as np
 import pytest
 
 from carx_jax import ConfigError, load_config, report
@@ -187,6 +188,15 @@ def runs(tmp_path_factory):
     (d / "run" / "mc_config.json").write_text(json.dumps(fingerprint(load_config(["steps=5"]))))
     (d / "run" / ".hydra" / "overrides.yaml").write_text("- steps=5\n")
     jobs["mismatch"] = (cli(d, f"hydra.run.dir={d / 'run'}", "steps=6"), d)
+    # The same config, but a chunk computed by other engine code (the package edited since)
+    d = root / "stale"
+    (d / "run" / ".hydra").mkdir(parents=True)
+    (d / "run" / "chunks").mkdir()
+    (d / "run" / "mc_config.json").write_text(json.dumps(fingerprint(load_config(["steps=5"]))))
+    (d / "run" / ".hydra" / "overrides.yaml").write_text("- steps=5\n")
+    np.savez(d / "run" / "chunks" / "chunk_000000.npz", episodes=np.asarray([0, 10]),
+             engine_source=np.asarray("0" * 64))
+    jobs["stale"] = (cli(d, f"hydra.run.dir={d / 'run'}", "steps=5"), d)
     slow_first = sorted(jobs, key=lambda name: name.startswith("row"))  # the compiling runs do not trail
     with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
         futures = {name: pool.submit(_run, jobs[name][0]) for name in slow_first}
@@ -365,6 +375,21 @@ def test_mismatched_run_folder_refused_before_hydra_rewrites_it(runs):
     assert (run / ".hydra" / "overrides.yaml").read_text() == "- steps=5\n"  # the folder's record is intact
     assert sorted(p.name for p in run.iterdir()) == [".hydra", "mc_config.json"]
     assert json.loads((run / "mc_config.json").read_text())["steps"] == 5
+
+
+@pytest.mark.slow
+def test_chunks_of_other_engine_code_refused_before_hydra_rewrites_the_folder(runs):
+    out, folder = runs["stale"]
+    assert out.returncode == 2, out.stderr
+    line = one_error_line(out)
+    run = folder / "run"
+    assert line.startswith(f"carx-jax: error: {run / 'chunks' / 'chunk_000000.npz'} was computed by engine code "
+                           "000000000000, and the engine's code is now "), line
+    assert f"Delete {run / 'chunks'} to run the folder afresh" in line
+    assert_clean(out)
+    assert (run / ".hydra" / "overrides.yaml").read_text() == "- steps=5\n"
+    assert sorted(p.name for p in run.iterdir()) == [".hydra", "chunks", "mc_config.json"]
+    assert [p.name for p in (run / "chunks").iterdir()] == ["chunk_000000.npz"]
 
 
 def test_bad_values_refused_by_dataclasses_too():

@@ -180,6 +180,61 @@ def test_folder_with_another_config_is_refused(tmp_path):
 
 
 @pytest.mark.slow
+def _folder_bytes(run_dir):
+    """Every file's bytes but the lock's (each run rewrites the lock with its time)."""
+    return {p.relative_to(run_dir).as_posix(): p.read_bytes() for p in sorted(run_dir.rglob("*"))
+            if p.is_file() and p.name != ".carx-jax.lock"}
+
+
+def test_chunks_of_other_engine_code_are_refused_before_anything_is_written(tmp_path, monkeypatch):
+    """A chunk records the digest of the package's code; after an edit of the code (same version),
+    resuming refuses the folder, naming the chunk and what to do, and leaves every file as it was."""
+    small = dataclasses.replace(BASE, episodes=20)
+    mc.run(small, run_dir=tmp_path)
+    with np.load(tmp_path / "chunks" / "chunk_000000.npz") as data:
+        assert str(data[runfolder.SOURCE_KEY]) == runfolder.engine_source()
+    before = _folder_bytes(tmp_path)
+    monkeypatch.setattr(runfolder, "engine_source", lambda: "f" * 64)
+    compiled = []
+    monkeypatch.setattr(mc, "compile_plan", lambda *a, **k: compiled.append(a))
+    with pytest.raises(mc.RunFolderError, match=r"chunk_000000\.npz was computed by engine code [0-9a-f]{12}, and "
+                       r"the engine's code is now ffffffffffff .*Delete .*chunks to run the folder afresh"):
+        mc.run(small, run_dir=tmp_path)
+    assert not compiled and _folder_bytes(tmp_path) == before
+
+
+def test_chunks_that_record_no_engine_code_are_refused(tmp_path):
+    small = dataclasses.replace(BASE, episodes=20)
+    mc.run(small, run_dir=tmp_path)
+    path = tmp_path / "chunks" / "chunk_000001.npz"
+    with np.load(path) as data:
+        old = {k: data[k] for k in data.files if k != runfolder.SOURCE_KEY}
+    np.savez(path, **old)  # as an engine before the digest wrote it
+    with pytest.raises(mc.RunFolderError, match=r"chunk_000001\.npz was computed by an engine that did not record"):
+        runfolder.check(tmp_path, small)
+
+
+def test_a_whole_folder_list_is_checked_before_any_folder_is_claimed(tmp_path, monkeypatch):
+    small = dataclasses.replace(BASE, episodes=20)
+    mc.run(small, run_dir=tmp_path / "old")
+    monkeypatch.setattr(runfolder, "engine_source", lambda: "0" * 64)
+    with pytest.raises(mc.RunFolderError, match="old/chunks/chunk_000000"):
+        mc.run_jobs([small, small], [tmp_path / "new", tmp_path / "old"], vectorize=False)
+    assert not (tmp_path / "new" / "mc_config.json").exists()  # the first folder was not claimed
+
+
+def test_the_engine_digest_follows_the_package_files():
+    import hashlib
+    import pathlib
+
+    root = pathlib.Path(carx_jax.__file__).parent
+    digest = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        digest.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+    assert runfolder.engine_source() == digest.hexdigest()
+    assert len(list(root.rglob("*.py"))) > 50  # the whole package, subpackages included
+
+
 def test_diverged_episodes_are_flagged_and_excluded():
     """Negative damping makes the plant unstable; its episodes go non-finite."""
     cfg = dataclasses.replace(

@@ -76,7 +76,8 @@ class Job:
     def add(self, index: int, lo: int, hi: int, outs: list[tuple[ChunkOutput, Any]], kept_here: bool) -> None:
         """Take chunk ``index`` (episodes [lo, hi)) from each group's lanes, lane e * C + c: per group
         the chunk's output and the per-step sums after it."""
-        record: dict[str, np.ndarray] = {"episodes": np.asarray([lo, hi])}
+        record: dict[str, np.ndarray] = {"episodes": np.asarray([lo, hi]),
+                                         runfolder.SOURCE_KEY: np.asarray(runfolder.engine_source())}
         n, cfg = hi - lo, self.cfg
         for k, (g, (out, acc)) in enumerate(zip(self.plan.groups, outs)):
             self.acc[k] = acc

@@ -5,7 +5,9 @@ condition: its summaries, its kept trajectories and the per-step sums after
 it); a run on the same folder loads the complete chunks and continues, and ends
 with the same numbers as an uninterrupted run. ``mc_config.json`` records the
 config entries that decide the numbers (:func:`fingerprint`); a folder holding
-another config is refused. :func:`session` is the one place that takes a run's
+another config is refused. Each chunk file also records a digest of the engine's
+code (:func:`engine_source`): chunks computed by other code (the package edited or
+upgraded since) are refused too, rather than mixed with new ones. :func:`session` is the one place that takes a run's
 folders: the lock (a second process is refused), the stop-at-safe-points signal
 handling, the config claim and the cleanup of temporaries an interrupted run
 left.
@@ -14,6 +16,8 @@ left.
 from __future__ import annotations
 
 import contextlib
+import functools
+import hashlib
 import json
 import logging
 import pathlib
@@ -61,6 +65,55 @@ def fingerprint(cfg: ExperimentConfig) -> dict[str, Any]:
     # that a folder of explicit 1000-episode chunks resumes under ``auto`` choosing 1000, and none other
     data["mc"]["chunk_size"] = cfg.chunk_episodes
     return {**data, "engine_version": carx_jax.__version__}
+
+
+@functools.cache
+def engine_source() -> str:
+    """SHA-256 of the ``carx_jax`` package's Python files (their paths and bytes, in path order).
+
+    The engine version alone does not tell two checkouts apart: a chunk written before an edit of
+    the code would be resumed after it under the same ``__version__``. Plugins loaded from outside
+    the package are not covered (their config entries are).
+    """
+    import carx_jax
+
+    root = pathlib.Path(carx_jax.__file__).parent
+    digest = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        digest.update(path.relative_to(root).as_posix().encode() + b"\0")
+        digest.update(path.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
+#: the chunk files' entry holding :func:`engine_source` (no ``/``: not a condition's entry)
+SOURCE_KEY = "engine_source"
+
+
+def check_chunks_source(run_dir: pathlib.Path) -> None:
+    """Refuse a folder whose chunk files were computed by other engine code (nothing is written).
+
+    An unreadable chunk is left to the run, which runs it again (:func:`load_chunk`).
+    """
+    chunks = pathlib.Path(run_dir) / "chunks"
+    now = engine_source()
+    for path in sorted(chunks.glob("chunk_*.npz")) if chunks.is_dir() else []:
+        try:
+            with np.load(path) as data:
+                have = str(data[SOURCE_KEY]) if SOURCE_KEY in data.files else None
+        except (OSError, ValueError, EOFError):
+            continue
+        if have != now:
+            what = f"engine code {have[:12]}" if have else "an engine that did not record its code"
+            raise RunFolderError(
+                f"{path} was computed by {what}, and the engine's code is now {now[:12]} (carx_jax's files "
+                f"changed since); refusing to mix its numbers with new ones. Delete {chunks} to run the "
+                "folder afresh, or use a new folder (hydra.run.dir=...).")
+
+
+def check(run_dir: pathlib.Path, cfg: ExperimentConfig) -> None:
+    """Refuse a folder of another config or of chunks computed by other code (nothing is written)."""
+    check_folder(run_dir, cfg)
+    check_chunks_source(run_dir)
 
 
 def result_config(cfg: ExperimentConfig) -> dict[str, Any]:
@@ -164,11 +217,13 @@ def session(folders):
 def prepare(run_dir, cfg: ExperimentConfig) -> None:
     """Claim a held folder for ``cfg`` and remove the temporaries an interrupted run left."""
     run_dir = pathlib.Path(run_dir)
+    check(run_dir, cfg)
     claim_folder(run_dir, cfg)
     stale = io.remove_stale_temporaries(run_dir) + io.remove_stale_temporaries(run_dir / "chunks")
     if stale:
         log.info("removed %d partial file(s) an interrupted run left in %s", stale, run_dir)
 
 
-__all__ = ["RunFolderError", "check_folder", "chunk_path", "claim_folder", "completed_chunks", "diff_keys",
-           "execution_config", "fingerprint", "load_chunk", "prepare", "result_config", "session"]
+__all__ = ["SOURCE_KEY", "RunFolderError", "check", "check_chunks_source", "check_folder", "chunk_path",
+           "claim_folder", "completed_chunks", "diff_keys", "engine_source", "execution_config", "fingerprint",
+           "load_chunk", "prepare", "result_config", "session"]
