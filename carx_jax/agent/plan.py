@@ -43,7 +43,8 @@ SOLVERS = ("jacobi", "gauss_seidel", "team")
 #: XLA options the planner's programs compile with on a CPU (the controller's ``compile_options``):
 #: XLA's older loop emitters instead of its MLIR fusion emitters generate the kernels. The same
 #: arithmetic, fused into other kernels, so the plans move at round-off; 1.1-1.2x faster warm at
-#: H = 5 (docs/planning.md, Speed). The one-step agents gain nothing warm and keep XLA's default.
+#: H = 5 (docs/planning.md, Speed). The one-step agents gain nothing warm and keep XLA's default
+#: (with it their recorded J and predictive variance move at round-off, so their pinned numbers would).
 CPU_COMPILE_OPTIONS = (("xla_cpu_use_fusion_emitters", False),)
 
 
