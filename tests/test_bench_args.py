@@ -2,7 +2,7 @@
 
 import pytest
 
-from carx_jax import bench
+from carx_jax import bench, bench_cli
 
 
 def test_a_condition_entry_may_name_its_chunk_size():
@@ -39,7 +39,7 @@ def test_the_horizon_target_runs_issue_10s_case_in_a_new_process(monkeypatch, tm
     from carx_jax import bench_variants
 
     runs = []
-    monkeypatch.setattr(bench, "split_host_devices", lambda: None)  # leave this process's XLA_FLAGS alone
+    monkeypatch.setattr(bench_cli, "split_host_devices", lambda: None)  # leave this process's XLA_FLAGS alone
     monkeypatch.setattr(bench_variants, "new_process", lambda over, n: runs.append((over, n)) or 359.0)
     assert bench.main(["--horizon-target", "--out", str(tmp_path)]) == 0
     assert runs == [(["agent.optimizer=newton", "agent.horizon=5"], 10_000)]
@@ -87,7 +87,7 @@ def test_the_float32_drift_compares_the_two_precisions_on_the_same_noise():
 
 def test_the_gpu_report_refuses_a_machine_without_one_before_anything_runs(monkeypatch, tmp_path, capsys):
     """``--gpu-report`` on a CPU: one clear line and no file, unless ``--allow-cpu``; bad sizes are named."""
-    monkeypatch.setattr(bench, "split_host_devices", lambda: None)
+    monkeypatch.setattr(bench_cli, "split_host_devices", lambda: None)
     monkeypatch.setattr(bench, "first_and_warm", lambda *a, **k: pytest.fail("nothing may be timed"))
     with pytest.raises(SystemExit):
         bench.main(["--gpu-report", "--out", str(tmp_path)])
