@@ -61,6 +61,11 @@ def parser() -> argparse.ArgumentParser:
                              "one core, with XLA's operation count and a float64 matrix product's speed beside it "
                              "(a new process; writes newton.json)")
     parser.add_argument("--newton-problems", type=int, default=512, help="problems per call of --newton")
+    parser.add_argument("--layout", action="store_true",
+                        help="only time the paper agent's belief update and control choice with the episodes first "
+                             "(vmap, as the engine runs them) and last, one core, and check their bits (a new "
+                             "process; writes layout.json)")
+    parser.add_argument("--layout-lanes", type=int, default=1008, help="agents side by side in --layout")
     parser.add_argument("--kernels", metavar="NAMES", default=None,
                         help="only trace a warm run of each named condition preset (comma separated; name@N: chunks "
                              "of N) and rank its kernels with the source lines behind them (writes kernels.json)")
@@ -91,6 +96,12 @@ def main(argv=None) -> int:
         from carx_jax import bench_newton
 
         return bench_newton.run_in_new_process(pathlib.Path(args.out), 32 if args.quick else args.newton_problems)
+    if args.layout:
+        if args.layout_lanes < 1:
+            parser_.error(f"--layout-lanes: {args.layout_lanes} is not an integer >= 1")
+        from carx_jax import bench_layout
+
+        return bench_layout.run_in_new_process(pathlib.Path(args.out), 16 if args.quick else args.layout_lanes)
     if args.kernels is not None:
         from carx_jax import bench_kernels
 

@@ -197,3 +197,40 @@ def test_the_newton_bench_refuses_a_time_too_small_to_measure(monkeypatch, tmp_p
     assert bench_newton.main(["--out", str(tmp_path)]) == 2
     assert "use --problems of 64 or more" in capsys.readouterr().err
     assert (tmp_path / "newton.json").read_text() == "{}"
+
+
+def test_the_layout_bench_refuses_bad_sizes_before_anything_runs(monkeypatch, tmp_path, capsys):
+    from carx_jax import bench_layout
+
+    monkeypatch.setattr(bench_layout, "run_in_new_process", lambda *a: pytest.fail("ran"))
+    with pytest.raises(SystemExit):
+        bench.main(["--layout", "--layout-lanes", "0", "--out", str(tmp_path)])
+    assert "--layout-lanes: 0 is not an integer >= 1" in capsys.readouterr().err
+    for flag in ("--lanes", "--steps", "--rounds"):
+        with pytest.raises(SystemExit):
+            bench_layout.main([flag, "-2", "--out", str(tmp_path)])
+        assert f"{flag}: -2 is not an integer >= 1" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
+def test_the_layout_bench_runs_the_agent_with_the_episodes_last_to_the_bit():
+    """bench_layout's programs: the belief update and the stationary choice called on arrays with the
+    episodes on the trailing axes give the bits of the engine's vmapped layout (and so does the
+    episodes-first carry transposed around the update); the choices are not all alike."""
+    import numpy as np
+
+    from carx_jax import bench_layout
+
+    progs = bench_layout.programs(lanes=24, steps=6, seed=3)
+    outs = {name: bench_layout._outputs(name, f(*args)) for name, (f, args) in progs.items()}
+    for other in ("observe_last", "observe_transposed"):
+        for a, b in zip(outs["observe_first"], outs[other]):
+            assert a.shape == b.shape and np.array_equal(a, b), other
+    for a, b in zip(outs["act_first"], outs["act_last"]):
+        assert a.shape == b.shape == (6, 24) and np.array_equal(a, b)
+    u = outs["act_first"][0]
+    assert np.all(np.abs(u) <= 1.0) and len(np.unique(u)) > 10
+    r = bench_layout.measure(lanes=8, steps=3, rounds=1)
+    assert all(r["same_bits_as_episodes_first"].values())
+    assert all(v > 0 for v in r["ns_per_lane_step"].values()) and set(r["speedup_episodes_last"]) == {
+        "observe", "observe_transposed", "act"}

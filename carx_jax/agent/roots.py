@@ -98,6 +98,9 @@ def candidate_indices(coef: Array, lo: Array, hi: Array, n: int, rising_only: bo
     bisection fewer and +-2 cells, 5 candidates per root instead of 3, cost more:
     the candidates' J, a logarithm each, are the larger part of the search.)
 
+    ``coef`` is (4,) under ``vmap``, or (4, *batch) with the batch on trailing axes (the candidates
+    are then (8 or 11, *batch)).
+
     ``rising_only``: the caller guarantees a positive leading coefficient (the
     variance term is on: see :func:`carx_jax.agent.efe.stationary_cubic`). The cubic then rises, falls
     between its critical points and rises again, and a root on the falling piece is
@@ -110,8 +113,9 @@ def candidate_indices(coef: Array, lo: Array, hi: Array, n: int, rising_only: bo
     pieces = _monotone_pieces(coef, lo, hi)
     iters = candidate_bisections(n)  # final bracket: under half a cell (see above)
     cell = (hi - lo) / (n - 1)
-    offsets = jnp.arange(-1, 2, dtype=jnp.int32)
-    out = [jnp.asarray([0, n - 1], jnp.int32)]
+    batch = jnp.shape(coef[0])  # () under vmap; trailing batch axes when called on them directly
+    offsets = jnp.arange(-1, 2, dtype=jnp.int32).reshape((3,) + (1,) * len(batch))
+    out = [jnp.broadcast_to(jnp.asarray([0, n - 1], jnp.int32).reshape((2,) + (1,) * len(batch)), (2,) + batch)]
     for a, b, bracket in _bisected_in_loop(coef, pieces[::2] if rising_only else pieces, iters):
         centre = jnp.where(bracket, jnp.round((0.5 * (a + b) - lo) / cell), 0.0).astype(jnp.int32)
         out.append(centre + offsets)

@@ -1,0 +1,199 @@
+"""``carx-jax-bench --layout``: the paper agent's belief update and control choice with the episodes
+first (under ``vmap``, as the engine runs them) against the episodes last, on one core.
+
+Under ``vmap`` over episodes the batch is the slowest axis of every array, so a kernel that reads
+the entries of each episode's small vectors and matrices reads them at a stride (see
+docs/benchmark.md, "Scalar code"). The agent's functions index their small axes first, so they also
+run unchanged on arrays with the batch on the trailing axes. This times, for ``lanes`` agents side
+by side over ``steps`` scanned steps, best of ``rounds`` alternating warm calls:
+
+* ``observe``: :func:`carx_jax.agent.belief.observe` (the substitutions, the gain-form mean, the
+  factor's rank-one update) with the episodes first (``vmap``), last (called directly), and first
+  but transposed to last around the update inside each step;
+* ``act``: :func:`carx_jax.agent.efe.act` with the default stationary search, first and last;
+
+and checks that every layout gives the same bits. The coupled agent's regressor (D = 6, the control
+in slot 2), the paper's limits, grid and goal variance; random beliefs and regressors (a fixed seed).
+It runs in a process of its own pinned to one core, with one XLA device.
+
+Writes ``layout.json`` into ``--out``. ``python -m carx_jax.bench_layout --help`` runs it alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import subprocess
+import sys
+import time
+
+from carx_jax.bench_newton import _one_device, _pin_one_core
+
+DIM = 6  # the coupled agent's regressor: own outputs, the other's outputs, controls
+CONTROL = 2  # the current control's slot in it
+
+
+def _inputs(lanes: int, steps: int, seed: int):
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    a = rng.standard_normal((lanes, DIM, DIM))
+    chol = np.linalg.cholesky(a @ a.transpose(0, 2, 1) + DIM * np.eye(DIM))
+    xs = 0.3 * rng.standard_normal((steps, lanes, DIM))
+    return {
+        "mean": 0.3 * rng.standard_normal((lanes, DIM)), "chol": chol, "alpha": np.full(lanes, 3.0),
+        "beta": np.full(lanes, 2.0), "xs": xs, "ys": rng.standard_normal((steps, lanes)),
+        "x0": np.where(np.arange(DIM) == CONTROL, 0.0, xs),  # the choice's regressors: 0 in the control slot
+    }
+
+
+def programs(lanes: int, steps: int, seed: int = 0) -> dict:
+    """name -> (compiled program, its arguments, the output compared across layouts)."""
+    import jax
+    import jax.numpy as jnp
+
+    from carx_jax.agent import belief, efe
+
+    inp = _inputs(lanes, steps, seed)
+    limits, n_grid = (-1.0, 1.0), 999
+    params = efe.EFEParams(goal_mean=jnp.full(lanes, 0.5), goal_var=jnp.full(lanes, 1e-2),
+                           eta=jnp.full(lanes, 1e-3))
+
+    def observe_first(mean, chol, alpha, beta, xs, ys):
+        def body(c, xy):
+            post, pred = jax.vmap(belief.observe)(belief.NormalGamma(*c), *xy)
+            return tuple(post), pred.scale2
+        return jax.lax.scan(body, (mean, chol, alpha, beta), (xs, ys))
+
+    def observe_last(mean, chol, alpha, beta, xs, ys):  # mean (D, lanes), chol (D, D, lanes), xs (steps, D, lanes)
+        def body(c, xy):
+            post, pred = belief.observe(belief.NormalGamma(*c), *xy)
+            return tuple(post), pred.scale2
+        return jax.lax.scan(body, (mean, chol, alpha, beta), (xs, ys))
+
+    def observe_transposed(mean, chol, alpha, beta, xs, ys):
+        def body(c, xy):
+            m, L, a, b = c
+            post, pred = belief.observe(belief.NormalGamma(m.T, L.transpose(1, 2, 0), a, b), xy[0].T, xy[1])
+            return (post.mean.T, post.chol.transpose(2, 0, 1), post.alpha, post.beta), pred.scale2
+        return jax.lax.scan(body, (mean, chol, alpha, beta), (xs, ys))
+
+    def choose(bel, x0, p):
+        u, info = efe.act(bel, x0, CONTROL, limits, p, n_grid=n_grid, search="stationary")
+        return u, info.efe, info.pred_var
+
+    others = jnp.arange(DIM) != CONTROL  # the slots a choice may move (the control's stays 0)
+
+    def act_first(mean, chol, alpha, beta, x0s):
+        def body(shift, x0):  # each step's choice moves the next step's regressors (no step is hoisted)
+            out = jax.vmap(choose)(belief.NormalGamma(mean, chol, alpha, beta), x0 + shift[:, None] * others,
+                                   params)
+            return shift + 1e-3 * out[0], out
+        return jax.lax.scan(body, jnp.zeros(lanes), x0s)[1]
+
+    def act_last(mean, chol, alpha, beta, x0s):
+        def body(shift, x0):
+            out = choose(belief.NormalGamma(mean, chol, alpha, beta), x0 + shift[None] * others[:, None], params)
+            return shift + 1e-3 * out[0], out
+        return jax.lax.scan(body, jnp.zeros(lanes), x0s)[1]
+
+    first = (inp["mean"], inp["chol"], inp["alpha"], inp["beta"])
+    last = (inp["mean"].T.copy(), inp["chol"].transpose(1, 2, 0).copy(), inp["alpha"], inp["beta"])
+    xs_last, x0_last = inp["xs"].transpose(0, 2, 1).copy(), inp["x0"].transpose(0, 2, 1).copy()
+    cases = {
+        "observe_first": (observe_first, first + (inp["xs"], inp["ys"])),
+        "observe_last": (observe_last, last + (xs_last, inp["ys"])),
+        "observe_transposed": (observe_transposed, first + (inp["xs"], inp["ys"])),
+        "act_first": (act_first, first + (inp["x0"],)),
+        "act_last": (act_last, last + (x0_last,)),
+    }
+    return {name: (jax.jit(f).lower(*args).compile(), args) for name, (f, args) in cases.items()}
+
+
+def _outputs(name: str, out) -> list:
+    """The compared outputs in the episodes-first layout: the predictive scales and the posterior's
+    mean and factor (observe); the controls, their J and predictive variances (act)."""
+    import numpy as np
+
+    if name.startswith("observe"):
+        (mean, chol, _, _), scale2 = out
+        if name == "observe_last":
+            mean, chol = np.asarray(mean).T, np.asarray(chol).transpose(2, 0, 1)
+        return [np.asarray(scale2), np.asarray(mean), np.asarray(chol)]
+    return [np.asarray(x) for x in out]
+
+
+def measure(lanes: int = 1008, steps: int = 90, rounds: int = 7, seed: int = 0) -> dict:
+    """Compile, check and time the five programs (see the module)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    progs = programs(lanes, steps, seed)
+    outs = {name: _outputs(name, f(*args)) for name, (f, args) in progs.items()}
+    same = {
+        "observe_last": all(np.array_equal(a, b) for a, b in zip(outs["observe_first"], outs["observe_last"])),
+        "observe_transposed": all(np.array_equal(a, b)
+                                  for a, b in zip(outs["observe_first"], outs["observe_transposed"])),
+        "act_last": all(np.array_equal(a, b) for a, b in zip(outs["act_first"], outs["act_last"])),
+    }
+    times: dict = {name: [] for name in progs}
+    for _ in range(rounds):
+        for name, (f, args) in progs.items():
+            t = time.perf_counter()
+            jax.block_until_ready(f(*args))
+            times[name].append(time.perf_counter() - t)
+    ns = {name: min(v) / (steps * lanes) * 1e9 for name, v in times.items()}
+    return {
+        "device": str(jax.devices()[0]), "jax": jax.__version__, "lanes": lanes, "steps": steps, "rounds": rounds,
+        "dim": DIM, "ns_per_lane_step": ns, "same_bits_as_episodes_first": same,
+        "speedup_episodes_last": {"observe": ns["observe_first"] / ns["observe_last"],
+                                  "observe_transposed": ns["observe_first"] / ns["observe_transposed"],
+                                  "act": ns["act_first"] / ns["act_last"]},
+    }
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m carx_jax.bench_layout", description=__doc__.splitlines()[0])
+    parser.add_argument("--out", default="results/bench", help="output folder (default results/bench)")
+    parser.add_argument("--lanes", type=int, default=1008, help="agents side by side (default 1008: a chunk's "
+                                                                 "504 episodes x 2 agents on one device)")
+    parser.add_argument("--steps", type=int, default=90, help="scanned steps per call (default 90)")
+    parser.add_argument("--rounds", type=int, default=7, help="alternating warm calls (default 7)")
+    args = parser.parse_args(argv)
+    for name in ("lanes", "steps", "rounds"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name}: {getattr(args, name)} is not an integer >= 1")
+    core = _pin_one_core()
+    _one_device()
+    result = measure(args.lanes, args.steps, args.rounds)
+    result["pinned_core"] = core
+    from carx_jax import io
+
+    out = pathlib.Path(args.out)
+    io.write_json(out / "layout.json", json.loads(json.dumps(result)))
+    ns, same = result["ns_per_lane_step"], result["same_bits_as_episodes_first"]
+    where = f"core {core}" if core is not None else "all cores (this OS cannot pin a process)"
+    print(f"carx-jax-bench --layout on {result['device']} ({where}): {args.lanes} lanes x {args.steps} steps, "
+          f"best of {args.rounds}, ns per lane and step")
+    for what in ("observe", "act"):
+        row = [f"episodes first {ns[what + '_first']:.1f}", f"last {ns[what + '_last']:.1f}"
+               f" ({ns[what + '_first'] / ns[what + '_last']:.2f}x, same bits: {same[what + '_last']})"]
+        if what == "observe":
+            row.append(f"first, transposed around it {ns['observe_transposed']:.1f}"
+                       f" (same bits: {same['observe_transposed']})")
+        print(f"  {what:8s} " + "; ".join(row))
+    print(f"wrote {out / 'layout.json'}", flush=True)
+    return 0
+
+
+def run_in_new_process(out: pathlib.Path, lanes: int) -> int:
+    """``carx-jax-bench --layout``: :func:`main` in a process of its own (pinned before JAX starts)."""
+    return subprocess.run([sys.executable, "-m", "carx_jax.bench_layout", "--out", str(out),
+                           "--lanes", str(lanes)]).returncode
+
+
+if __name__ == "__main__":
+    sys.exit(main())
