@@ -1,7 +1,7 @@
 """``carx-jax-bench``'s command line: its arguments, checked before anything is timed, and the mode
 each selects (the default benchmark is :func:`carx_jax.bench.full`; each ``--only``-style mode has its
-own module: ``bench_drift``, ``bench_gpu``, ``bench_kernels``, ``bench_newton``, ``bench_peer``,
-``bench_variants``)."""
+own module: ``bench_drift``, ``bench_gpu``, ``bench_kernels``, ``bench_layout``, ``bench_newton``,
+``bench_peer``, ``bench_variants``)."""
 
 from __future__ import annotations
 

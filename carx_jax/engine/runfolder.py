@@ -7,10 +7,10 @@ with the same numbers as an uninterrupted run. ``mc_config.json`` records the
 config entries that decide the numbers (:func:`fingerprint`); a folder holding
 another config is refused. Each chunk file also records a digest of the engine's
 code (:func:`engine_source`): chunks computed by other code (the package edited or
-upgraded since) are refused too, rather than mixed with new ones. :func:`session` is the one place that takes a run's
-folders: the lock (a second process is refused), the stop-at-safe-points signal
-handling, the config claim and the cleanup of temporaries an interrupted run
-left.
+upgraded since) are refused too, rather than mixed with new ones. :func:`session`
+is the one place that takes a run's folders: the lock (a second process is
+refused), the stop-at-safe-points signal handling, the config claim and the
+cleanup of temporaries an interrupted run left.
 """
 
 from __future__ import annotations
