@@ -130,3 +130,23 @@ def test_the_looped_bisection_brackets_each_root_within_half_a_cell(rng):
         assert np.all(np.asarray(b) - np.asarray(a) < 0.5 * cell)
         brackets += int(np.sum(bracket))
     assert brackets >= 1000  # the random cubics do have roots in the range
+
+
+@pytest.mark.parametrize("rising_only", [True, False])
+def test_candidate_indices_take_trailing_batch_axes_with_the_vmapped_answer(rng, rising_only):
+    """Called on (4, *batch) coefficients directly, candidate_indices gives, lane by lane, the indices
+    it gives under vmap (the layout carx-jax-bench --layout times), ends first, in range."""
+    n, lo, hi = 999, -1.0, 1.0
+    coef = rng.standard_normal((300, 4)) * 10.0 ** rng.uniform(-3, 3, (300, 1))
+    coef[:40, 0] = 0.0  # a quadratic or lower: no or one critical point
+    coef[40:80, :3] = 0.0  # a constant: no root at all
+    if rising_only:
+        coef[:, 0] = np.abs(coef[:, 0])
+    cand = lambda c: roots.candidate_indices(c, lo, hi, n, rising_only)  # noqa: E731
+    vmapped = np.asarray(jax.jit(jax.vmap(cand))(jnp.asarray(coef)))  # (300, k)
+    trailing = np.asarray(jax.jit(cand)(jnp.asarray(coef.T.reshape(4, 20, 15))))  # (k, 20, 15)
+    k = 8 if rising_only else 11
+    assert vmapped.shape == (300, k) and trailing.shape == (k, 20, 15)
+    np.testing.assert_array_equal(trailing.reshape(k, 300).T, vmapped)
+    assert np.all(vmapped[:, 0] == 0) and np.all(vmapped[:, 1] == n - 1)
+    assert vmapped.min() >= 0 and vmapped.max() <= n - 1 and len(np.unique(vmapped[:, 2:])) > 100
