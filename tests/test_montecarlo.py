@@ -203,6 +203,21 @@ def test_chunks_of_other_engine_code_are_refused_before_anything_is_written(tmp_
     assert not compiled and _folder_bytes(tmp_path) == before
 
 
+def test_chunks_of_other_jax_versions_are_refused(tmp_path, monkeypatch):
+    small = dataclasses.replace(BASE, episodes=20)
+    mc.run(small, run_dir=tmp_path)
+    with np.load(tmp_path / "chunks" / "chunk_000001.npz") as data:
+        assert str(data[runfolder.RUNTIME_KEY]) == runfolder.engine_runtime()
+    import jax
+    import jaxlib
+
+    assert runfolder.engine_runtime() == f"jax {jax.__version__}, jaxlib {jaxlib.__version__}"
+    monkeypatch.setattr(runfolder, "engine_runtime", lambda: "jax 9.9.9, jaxlib 9.9.9")
+    with pytest.raises(mc.RunFolderError, match=rf"chunk_000000\.npz was computed with jax {jax.__version__}, "
+                       r"jaxlib .*, and this process has jax 9\.9\.9, jaxlib 9\.9\.9; refusing to mix"):
+        runfolder.check(tmp_path, small)
+
+
 def test_chunks_that_record_no_engine_code_are_refused(tmp_path):
     small = dataclasses.replace(BASE, episodes=20)
     mc.run(small, run_dir=tmp_path)

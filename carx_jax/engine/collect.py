@@ -77,7 +77,8 @@ class Job:
         """Take chunk ``index`` (episodes [lo, hi)) from each group's lanes, lane e * C + c: per group
         the chunk's output and the per-step sums after it."""
         record: dict[str, np.ndarray] = {"episodes": np.asarray([lo, hi]),
-                                         runfolder.SOURCE_KEY: np.asarray(runfolder.engine_source())}
+                                         runfolder.SOURCE_KEY: np.asarray(runfolder.engine_source()),
+                                         runfolder.RUNTIME_KEY: np.asarray(runfolder.engine_runtime())}
         n, cfg = hi - lo, self.cfg
         for k, (g, (out, acc)) in enumerate(zip(self.plan.groups, outs)):
             self.acc[k] = acc

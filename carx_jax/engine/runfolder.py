@@ -6,8 +6,9 @@ it); a run on the same folder loads the complete chunks and continues, and ends
 with the same numbers as an uninterrupted run. ``mc_config.json`` records the
 config entries that decide the numbers (:func:`fingerprint`); a folder holding
 another config is refused. Each chunk file also records a digest of the engine's
-code (:func:`engine_source`): chunks computed by other code (the package edited or
-upgraded since) are refused too, rather than mixed with new ones. :func:`session`
+code (:func:`engine_source`) and the jax and jaxlib versions: chunks computed by other
+code (the package edited or upgraded since) or other versions are refused too,
+rather than mixed with new ones. :func:`session`
 is the one place that takes a run's folders: the lock (a second process is
 refused), the stop-at-safe-points signal handling, the config claim and the
 cleanup of temporaries an interrupted run left.
@@ -85,29 +86,46 @@ def engine_source() -> str:
     return digest.hexdigest()
 
 
-#: the chunk files' entry holding :func:`engine_source` (no ``/``: not a condition's entry)
+def engine_runtime() -> str:
+    """The jax and jaxlib versions (XLA's code generation, hence round-off, changes between them).
+
+    Read from the modules, without starting JAX's backend: the CLI checks folders before it sets
+    the host's device count."""
+    import jax
+    import jaxlib
+
+    return f"jax {jax.__version__}, jaxlib {jaxlib.__version__}"
+
+
+#: the chunk files' entries holding :func:`engine_source` and :func:`engine_runtime` (no ``/``: not
+#: a condition's entries)
 SOURCE_KEY = "engine_source"
+RUNTIME_KEY = "engine_runtime"
 
 
 def check_chunks_source(run_dir: pathlib.Path) -> None:
-    """Refuse a folder whose chunk files were computed by other engine code (nothing is written).
+    """Refuse a folder whose chunk files were computed by other engine code or under other jax and
+    jaxlib versions (nothing is written).
 
     An unreadable chunk is left to the run, which runs it again (:func:`load_chunk`).
     """
     chunks = pathlib.Path(run_dir) / "chunks"
-    now = engine_source()
+    now, runtime = engine_source(), engine_runtime()
+    advice = (f"refusing to mix its numbers with new ones. Delete {chunks} to run the folder afresh, or use a "
+              "new folder (hydra.run.dir=...).")
     for path in sorted(chunks.glob("chunk_*.npz")) if chunks.is_dir() else []:
         try:
             with np.load(path) as data:
-                have = str(data[SOURCE_KEY]) if SOURCE_KEY in data.files else None
+                have, ran = (str(data[k]) if k in data.files else None for k in (SOURCE_KEY, RUNTIME_KEY))
         except (OSError, ValueError, EOFError):
             continue
         if have != now:
             what = f"engine code {have[:12]}" if have else "an engine that did not record its code"
-            raise RunFolderError(
-                f"{path} was computed by {what}, and the engine's code is now {now[:12]} (carx_jax's files "
-                f"changed since); refusing to mix its numbers with new ones. Delete {chunks} to run the "
-                "folder afresh, or use a new folder (hydra.run.dir=...).")
+            raise RunFolderError(f"{path} was computed by {what}, and the engine's code is now {now[:12]} "
+                                 f"(carx_jax's files changed since); " + advice)
+        if ran != runtime:
+            raise RunFolderError(f"{path} was computed with {ran or 'unrecorded jax and jaxlib versions'}, and "
+                                 f"this process has {runtime}; " + advice)
 
 
 def check(run_dir: pathlib.Path, cfg: ExperimentConfig) -> None:
@@ -224,6 +242,6 @@ def prepare(run_dir, cfg: ExperimentConfig) -> None:
         log.info("removed %d partial file(s) an interrupted run left in %s", stale, run_dir)
 
 
-__all__ = ["SOURCE_KEY", "RunFolderError", "check", "check_chunks_source", "check_folder", "chunk_path",
-           "claim_folder", "completed_chunks", "diff_keys", "engine_source", "execution_config", "fingerprint",
-           "load_chunk", "prepare", "result_config", "session"]
+__all__ = ["RUNTIME_KEY", "SOURCE_KEY", "RunFolderError", "check", "check_chunks_source", "check_folder",
+           "chunk_path", "claim_folder", "completed_chunks", "diff_keys", "engine_runtime", "engine_source",
+           "execution_config", "fingerprint", "load_chunk", "prepare", "result_config", "session"]
