@@ -16,7 +16,7 @@ from carx_jax import bench, io
 from carx_jax.engine.process import split_host_devices
 
 
-def parser() -> argparse.ArgumentParser:
+def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``carx-jax-bench``."""
     parser = argparse.ArgumentParser(prog="carx-jax-bench", description=bench.__doc__.splitlines()[0])
     parser.add_argument("--out", default="results/bench", help="output folder (default results/bench)")
@@ -88,17 +88,17 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    parser_ = parser()
-    args = parser_.parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     if args.newton:
         if args.newton_problems < 1:
-            parser_.error(f"--newton-problems: {args.newton_problems} is not an integer >= 1")
+            parser.error(f"--newton-problems: {args.newton_problems} is not an integer >= 1")
         from carx_jax import bench_newton
 
         return bench_newton.run_in_new_process(pathlib.Path(args.out), 32 if args.quick else args.newton_problems)
     if args.layout:
         if args.layout_lanes < 1:
-            parser_.error(f"--layout-lanes: {args.layout_lanes} is not an integer >= 1")
+            parser.error(f"--layout-lanes: {args.layout_lanes} is not an integer >= 1")
         from carx_jax import bench_layout
 
         return bench_layout.run_in_new_process(pathlib.Path(args.out), 16 if args.quick else args.layout_lanes)
@@ -110,13 +110,13 @@ def main(argv=None) -> int:
     if args.kernels is not None:
         names = bench._names(args.kernels)
         if not names:
-            parser_.error("--kernels: name at least one condition preset (e.g. --kernels coupled,lqg)")
+            parser.error("--kernels: name at least one condition preset (e.g. --kernels coupled,lqg)")
         from carx_jax.checks import ConfigError
 
         try:
             bench_kernels.run(names, 200 if args.quick else args.kernel_episodes, pathlib.Path(args.out))
         except ConfigError as err:
-            parser_.error(f"--kernels: {err}")
+            parser.error(f"--kernels: {err}")
         return 0
     if args.gpu_report:
         from carx_jax import bench_gpu
@@ -126,13 +126,13 @@ def main(argv=None) -> int:
                      "planning": bench_gpu.parse_sizes("1000" if args.quick else args.gpu_planning_sizes,
                                                        "--gpu-planning-sizes")}
         except ValueError as err:
-            parser_.error(str(err))
+            parser.error(str(err))
         if not args.gpu_max_s > 0:
-            parser_.error(f"--gpu-max-s: {args.gpu_max_s} is not a number of seconds > 0")
+            parser.error(f"--gpu-max-s: {args.gpu_max_s} is not a number of seconds > 0")
         try:
             bench_gpu.run(pathlib.Path(args.out), sizes, args.gpu_max_s, allow_cpu=args.allow_cpu)
         except bench_gpu.NoGPU as err:
-            parser_.error(f"--gpu-report: {err}")
+            parser.error(f"--gpu-report: {err}")
         return 0
     if args.peer:
         from carx_jax import bench_peer
@@ -145,13 +145,13 @@ def main(argv=None) -> int:
         episodes = args.target_episodes if args.target_episodes is not None else (
             200 if args.quick else bench_variants.TARGET_EPISODES)
         if episodes < 1:
-            parser_.error(f"--target-episodes: {episodes} is not an integer >= 1")
+            parser.error(f"--target-episodes: {episodes} is not an integer >= 1")
         from carx_jax.checks import ConfigError
 
         try:
             bench_variants.run_target(episodes, pathlib.Path(args.out), args.target_overrides.split())
         except ConfigError as err:
-            parser_.error(f"--target-overrides: {err}")
+            parser.error(f"--target-overrides: {err}")
         return 0
     if args.plants or args.optimizers or args.horizon:
         from carx_jax import bench_variants
@@ -173,7 +173,7 @@ def main(argv=None) -> int:
         names = preset_names() if args.conditions in ("all", "none") else bench._names(args.conditions)
         print(f"carx-jax-bench --only-conditions on {jax.devices()[0]} ({os.cpu_count()} cores)", flush=True)
         rows = bench.time_conditions(names, 500 if args.quick else args.condition_episodes,
-                               **bench._survey(args.conditions in ("all", "none")))
+                                     **bench._survey(args.conditions in ("all", "none")))
         out = pathlib.Path(args.out)
         io.write_json(out / "conditions.json", json.loads(json.dumps(
             {"device": str(jax.devices()[0]), "cpu_count": os.cpu_count(), "jax": jax.__version__,

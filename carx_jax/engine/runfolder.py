@@ -233,9 +233,9 @@ def session(folders):
 
 
 def prepare(run_dir, cfg: ExperimentConfig) -> None:
-    """Claim a held folder for ``cfg`` and remove the temporaries an interrupted run left."""
+    """Claim a held folder for ``cfg`` and remove the temporaries an interrupted run left. The caller
+    has run :func:`check` on it (``montecarlo`` checks every folder of a run before claiming any)."""
     run_dir = pathlib.Path(run_dir)
-    check(run_dir, cfg)
     claim_folder(run_dir, cfg)
     stale = io.remove_stale_temporaries(run_dir) + io.remove_stale_temporaries(run_dir / "chunks")
     if stale:
