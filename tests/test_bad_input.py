@@ -197,6 +197,18 @@ def runs(tmp_path_factory):
     np.savez(d / "run" / "chunks" / "chunk_000000.npz", episodes=np.asarray([0, 10]),
              engine_source=np.asarray("0" * 64))
     jobs["stale"] = (cli(d, f"hydra.run.dir={d / 'run'}", "steps=5"), d)
+    # The same config and engine, but a chunk computed on another device
+    from carx_jax.engine import runfolder
+
+    d = root / "device"
+    (d / "run" / ".hydra").mkdir(parents=True)
+    (d / "run" / "chunks").mkdir()
+    (d / "run" / "mc_config.json").write_text(json.dumps(fingerprint(load_config(["steps=5"]))))
+    (d / "run" / ".hydra" / "overrides.yaml").write_text("- steps=5\n")
+    np.savez(d / "run" / "chunks" / "chunk_000000.npz", episodes=np.asarray([0, 10]),
+             engine_source=np.asarray(runfolder.engine_source()), engine_runtime=np.asarray(runfolder.engine_runtime()),
+             engine_platform=np.asarray("gpu (NVIDIA H100 80GB HBM3)"))
+    jobs["device"] = (cli(d, f"hydra.run.dir={d / 'run'}", "steps=5"), d)
     slow_first = sorted(jobs, key=lambda name: name.startswith("row"))  # the compiling runs do not trail
     with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
         futures = {name: pool.submit(_run, jobs[name][0]) for name in slow_first}
@@ -390,6 +402,19 @@ def test_chunks_of_other_engine_code_refused_before_hydra_rewrites_the_folder(ru
     assert (run / ".hydra" / "overrides.yaml").read_text() == "- steps=5\n"
     assert sorted(p.name for p in run.iterdir()) == [".hydra", "chunks", "mc_config.json"]
     assert [p.name for p in (run / "chunks").iterdir()] == ["chunk_000000.npz"]
+
+
+def test_chunks_of_another_device_refused_before_hydra_rewrites_the_folder(runs):
+    out, folder = runs["device"]
+    assert out.returncode == 2, out.stderr
+    line = one_error_line(out)
+    run = folder / "run"
+    assert line.startswith(f"carx-jax: error: {run / 'chunks' / 'chunk_000000.npz'} was computed on gpu (NVIDIA "
+                           "H100 80GB HBM3), and this process runs on cpu "), line
+    assert f"Delete {run / 'chunks'} to run the folder afresh" in line
+    assert_clean(out)
+    assert (run / ".hydra" / "overrides.yaml").read_text() == "- steps=5\n"
+    assert sorted(p.name for p in run.iterdir()) == [".hydra", "chunks", "mc_config.json"]
 
 
 def test_bad_values_refused_by_dataclasses_too():

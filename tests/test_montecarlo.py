@@ -218,6 +218,27 @@ def test_chunks_of_other_jax_versions_are_refused(tmp_path, monkeypatch):
         runfolder.check(tmp_path, small)
 
 
+def test_chunks_of_another_device_are_refused(tmp_path, monkeypatch):
+    """The device's platform and kind are recorded, and a folder of another device is refused before
+    anything is written; a folder without chunks is checked without asking for the device."""
+    import jax
+
+    small = dataclasses.replace(BASE, episodes=20)
+    mc.run(small, run_dir=tmp_path)
+    dev = jax.local_devices()[0]
+    with np.load(tmp_path / "chunks" / "chunk_000001.npz") as data:
+        assert str(data[runfolder.PLATFORM_KEY]) == runfolder.engine_platform() == f"{dev.platform} ({dev.device_kind})"
+    runfolder.check(tmp_path, small)  # the same device: accepted
+    monkeypatch.setattr(runfolder, "engine_platform", lambda: "gpu (NVIDIA H100 80GB HBM3)")
+    before = {p: p.read_bytes() for p in sorted(tmp_path.rglob("*")) if p.is_file()}
+    with pytest.raises(mc.RunFolderError, match=rf"chunk_000000\.npz was computed on {dev.platform} .*, and this "
+                       r"process runs on gpu \(NVIDIA H100 80GB HBM3\); refusing to mix"):
+        mc.run(small, run_dir=tmp_path)
+    assert {p: p.read_bytes() for p in sorted(tmp_path.rglob("*")) if p.is_file()} == before
+    monkeypatch.setattr(runfolder, "engine_platform", lambda: pytest.fail("the device was asked for"))
+    runfolder.check(tmp_path / "new", small)
+
+
 def test_chunks_that_record_no_engine_code_are_refused(tmp_path):
     small = dataclasses.replace(BASE, episodes=20)
     mc.run(small, run_dir=tmp_path)

@@ -78,7 +78,8 @@ class Job:
         the chunk's output and the per-step sums after it."""
         record: dict[str, np.ndarray] = {"episodes": np.asarray([lo, hi]),
                                          runfolder.SOURCE_KEY: np.asarray(runfolder.engine_source()),
-                                         runfolder.RUNTIME_KEY: np.asarray(runfolder.engine_runtime())}
+                                         runfolder.RUNTIME_KEY: np.asarray(runfolder.engine_runtime()),
+                                         runfolder.PLATFORM_KEY: np.asarray(runfolder.engine_platform())}
         n, cfg = hi - lo, self.cfg
         for k, (g, (out, acc)) in enumerate(zip(self.plan.groups, outs)):
             self.acc[k] = acc

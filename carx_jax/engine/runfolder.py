@@ -97,26 +97,42 @@ def engine_runtime() -> str:
     return f"jax {jax.__version__}, jaxlib {jaxlib.__version__}"
 
 
-#: the chunk files' entries holding :func:`engine_source` and :func:`engine_runtime` (no ``/``: not
-#: a condition's entries)
+def engine_platform() -> str:
+    """The platform and kind of the device the engine runs on (``cpu (cpu)``, ``gpu (NVIDIA H100 80GB HBM3)``):
+    XLA compiles other code for each, so the round-off differs. Starts JAX's backend.
+
+    The CPU's model is not in it (a CPU's instruction set also changes XLA's code): a folder moved
+    to a machine with another CPU is resumed (docs/reliability.md)."""
+    import jax
+
+    dev = jax.local_devices()[0]
+    return f"{dev.platform} ({dev.device_kind})"
+
+
+#: the chunk files' entries holding :func:`engine_source`, :func:`engine_runtime` and
+#: :func:`engine_platform` (no ``/``: not a condition's entries)
 SOURCE_KEY = "engine_source"
 RUNTIME_KEY = "engine_runtime"
+PLATFORM_KEY = "engine_platform"
 
 
 def check_chunks_source(run_dir: pathlib.Path) -> None:
-    """Refuse a folder whose chunk files were computed by other engine code or under other jax and
-    jaxlib versions (nothing is written).
+    """Refuse a folder whose chunk files were computed by other engine code, under other jax and
+    jaxlib versions, or on another platform or device kind (nothing is written).
 
-    An unreadable chunk is left to the run, which runs it again (:func:`load_chunk`).
+    An unreadable chunk is left to the run, which runs it again (:func:`load_chunk`). The device is
+    looked up (and JAX's backend started) only where a chunk file is found, so a new folder is
+    checked without starting it.
     """
     chunks = pathlib.Path(run_dir) / "chunks"
-    now, runtime = engine_source(), engine_runtime()
+    now, runtime, platform = engine_source(), engine_runtime(), None
     advice = (f"refusing to mix its numbers with new ones. Delete {chunks} to run the folder afresh, or use a "
               "new folder (hydra.run.dir=...).")
     for path in sorted(chunks.glob("chunk_*.npz")) if chunks.is_dir() else []:
         try:
             with np.load(path) as data:
-                have, ran = (str(data[k]) if k in data.files else None for k in (SOURCE_KEY, RUNTIME_KEY))
+                have, ran, where = (str(data[k]) if k in data.files else None
+                                    for k in (SOURCE_KEY, RUNTIME_KEY, PLATFORM_KEY))
         except (OSError, ValueError, EOFError):
             continue
         if have != now:
@@ -126,10 +142,15 @@ def check_chunks_source(run_dir: pathlib.Path) -> None:
         if ran != runtime:
             raise RunFolderError(f"{path} was computed with {ran or 'unrecorded jax and jaxlib versions'}, and "
                                  f"this process has {runtime}; " + advice)
+        platform = engine_platform() if platform is None else platform
+        if where != platform:
+            raise RunFolderError(f"{path} was computed on {where or 'an unrecorded device'}, and this process "
+                                 f"runs on {platform}; " + advice)
 
 
 def check(run_dir: pathlib.Path, cfg: ExperimentConfig) -> None:
-    """Refuse a folder of another config or of chunks computed by other code (nothing is written)."""
+    """Refuse a folder of another config or of chunks computed by other code, other jax versions or
+    on another device (nothing is written)."""
     check_folder(run_dir, cfg)
     check_chunks_source(run_dir)
 
@@ -242,6 +263,7 @@ def prepare(run_dir, cfg: ExperimentConfig) -> None:
         log.info("removed %d partial file(s) an interrupted run left in %s", stale, run_dir)
 
 
-__all__ = ["RUNTIME_KEY", "SOURCE_KEY", "RunFolderError", "check", "check_chunks_source", "check_folder",
-           "chunk_path", "claim_folder", "completed_chunks", "diff_keys", "engine_runtime", "engine_source",
-           "execution_config", "fingerprint", "load_chunk", "prepare", "result_config", "session"]
+__all__ = ["PLATFORM_KEY", "RUNTIME_KEY", "SOURCE_KEY", "RunFolderError", "check", "check_chunks_source",
+           "check_folder", "chunk_path", "claim_folder", "completed_chunks", "diff_keys", "engine_platform",
+           "engine_runtime", "engine_source", "execution_config", "fingerprint", "load_chunk", "prepare",
+           "result_config", "session"]
