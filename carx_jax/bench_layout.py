@@ -11,9 +11,18 @@ by side over ``steps`` scanned steps, best of ``rounds`` alternating warm calls:
   factor's rank-one update) with the episodes first (``vmap``), last (called directly), and first
   but transposed to last around the update inside each step;
 * ``act``: :func:`carx_jax.agent.efe.act` with the default stationary search, first and last;
+* ``step``: the two in one scanned step (the update, then the choice on the new belief), first and
+  last: what an agent step of an engine with the episodes last would cost at best (its plant, noise,
+  memories and records not counted);
 
-and checks that every layout gives the same bits. The coupled agent's regressor (D = 6, the control
-in slot 2), the paper's limits, grid and goal variance; random beliefs and regressors (a fixed seed).
+and checks that every layout gives the same bits. Where numba is installed (the ``bench`` extra) it
+also times the fast Numba peer (:mod:`carx_jax._peer_fast`) on the same core, one thread, the
+paper's coupled condition whole (plant and records included) with ``lanes / 2`` episodes: issue 13's
+warm target (1.5x the peer) needs an engine whose whole agent step costs under two thirds of the
+peer's, and the ``step`` rows say how near the agent's arithmetic alone comes to that.
+
+The coupled agent's regressor (D = 6, the control in slot 2), the paper's limits, grid and goal
+variance; random beliefs and regressors (a fixed seed).
 It runs in a process of its own pinned to one core, with one XLA device.
 
 Writes ``layout.json`` into ``--out``. ``python -m carx_jax.bench_layout --help`` runs it alone.
@@ -98,6 +107,24 @@ def programs(lanes: int, steps: int, seed: int = 0) -> dict:
             return shift + 1e-3 * out[0], out
         return jax.lax.scan(body, jnp.zeros(lanes), x0s)[1]
 
+    def step_first(mean, chol, alpha, beta, xs, ys, x0s):
+        def body(c, xyx):
+            shift, bel = c[0], belief.NormalGamma(*c[1:])
+            x, y, x0 = xyx
+            post, pred = jax.vmap(belief.observe)(bel, x, y)
+            out = jax.vmap(choose)(post, x0 + shift[:, None] * others, params)
+            return (shift + 1e-3 * out[0],) + tuple(post), (pred.scale2,) + out
+        return jax.lax.scan(body, (jnp.zeros(lanes), mean, chol, alpha, beta), (xs, ys, x0s))[1]
+
+    def step_last(mean, chol, alpha, beta, xs, ys, x0s):
+        def body(c, xyx):
+            shift, bel = c[0], belief.NormalGamma(*c[1:])
+            x, y, x0 = xyx
+            post, pred = belief.observe(bel, x, y)
+            out = choose(post, x0 + shift[None] * others[:, None], params)
+            return (shift + 1e-3 * out[0],) + tuple(post), (pred.scale2,) + out
+        return jax.lax.scan(body, (jnp.zeros(lanes), mean, chol, alpha, beta), (xs, ys, x0s))[1]
+
     first = (inp["mean"], inp["chol"], inp["alpha"], inp["beta"])
     last = (inp["mean"].T.copy(), inp["chol"].transpose(1, 2, 0).copy(), inp["alpha"], inp["beta"])
     xs_last, x0_last = inp["xs"].transpose(0, 2, 1).copy(), inp["x0"].transpose(0, 2, 1).copy()
@@ -107,13 +134,16 @@ def programs(lanes: int, steps: int, seed: int = 0) -> dict:
         "observe_transposed": (observe_transposed, first + (inp["xs"], inp["ys"])),
         "act_first": (act_first, first + (inp["x0"],)),
         "act_last": (act_last, last + (x0_last,)),
+        "step_first": (step_first, first + (inp["xs"], inp["ys"], inp["x0"])),
+        "step_last": (step_last, last + (xs_last, inp["ys"], x0_last)),
     }
     return {name: (jax.jit(f).lower(*args).compile(), args) for name, (f, args) in cases.items()}
 
 
 def _outputs(name: str, out) -> list:
     """The compared outputs in the episodes-first layout: the predictive scales and the posterior's
-    mean and factor (observe); the controls, their J and predictive variances (act)."""
+    mean and factor (observe); the controls, their J and predictive variances (act); the predictive
+    scales, controls, J and predictive variances (step)."""
     import numpy as np
 
     if name.startswith("observe"):
@@ -124,8 +154,37 @@ def _outputs(name: str, out) -> list:
     return [np.asarray(x) for x in out]
 
 
-def measure(lanes: int = 1008, steps: int = 90, rounds: int = 7, seed: int = 0) -> dict:
-    """Compile, check and time the five programs (see the module)."""
+def peer_on_this_core(episodes: int, steps: int, rounds: int) -> dict | None:
+    """The fast Numba peer's coupled condition (``episodes`` episodes of ``steps`` steps, one thread), best
+    of ``rounds`` warm calls: ns per agent step, the whole episode counted. None without numba."""
+    try:
+        import numba
+    except ImportError:
+        return None
+    import dataclasses
+
+    from carx_jax import bench, bench_peer, peer
+
+    cfg = dataclasses.replace(bench._cfg(episodes, steps), conditions=("coupled",))
+    prob, noise = peer.problem(cfg, "coupled"), bench_peer._peer_noise(cfg)
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        peer.run_problem(prob, noise, "fast")  # compiles, or loads Numba's cache
+        best = float("inf")
+        for _ in range(rounds):
+            t = time.perf_counter()
+            peer.run_problem(prob, noise, "fast")
+            best = min(best, time.perf_counter() - t)
+    finally:
+        numba.set_num_threads(threads)
+    return {"episodes": episodes, "threads": 1, "best_s": best,
+            "ns_per_agent_step": best / (episodes * steps * cfg.n_agents) * 1e9}
+
+
+def measure(lanes: int = 1008, steps: int = 90, rounds: int = 7, seed: int = 0, peer: bool = True) -> dict:
+    """Compile, check and time the seven programs, and the peer (``peer``) where numba is installed (see the
+    module)."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -138,6 +197,7 @@ def measure(lanes: int = 1008, steps: int = 90, rounds: int = 7, seed: int = 0) 
         "observe_transposed": all(np.array_equal(a, b)
                                   for a, b in zip(outs["observe_first"], outs["observe_transposed"])),
         "act_last": all(np.array_equal(a, b) for a, b in zip(outs["act_first"], outs["act_last"])),
+        "step_last": all(np.array_equal(a, b) for a, b in zip(outs["step_first"], outs["step_last"])),
     }
     times: dict = {name: [] for name in progs}
     for _ in range(rounds):
@@ -146,12 +206,20 @@ def measure(lanes: int = 1008, steps: int = 90, rounds: int = 7, seed: int = 0) 
             jax.block_until_ready(f(*args))
             times[name].append(time.perf_counter() - t)
     ns = {name: min(v) / (steps * lanes) * 1e9 for name, v in times.items()}
+    fast = peer_on_this_core(max(lanes // 2, 1), steps, rounds) if peer else None
+    extra = {}
+    if fast is not None:
+        # the target's bound: an engine at 1.5x the peer has 1/1.5 of its time per agent step, all in
+        extra = {"peer_fast": fast, "target_ns_per_agent_step": fast["ns_per_agent_step"] / 1.5,
+                 "step_last_over_target": ns["step_last"] / (fast["ns_per_agent_step"] / 1.5)}
     return {
         "device": str(jax.devices()[0]), "jax": jax.__version__, "lanes": lanes, "steps": steps, "rounds": rounds,
         "dim": DIM, "ns_per_lane_step": ns, "same_bits_as_episodes_first": same,
         "speedup_episodes_last": {"observe": ns["observe_first"] / ns["observe_last"],
                                   "observe_transposed": ns["observe_first"] / ns["observe_transposed"],
-                                  "act": ns["act_first"] / ns["act_last"]},
+                                  "act": ns["act_first"] / ns["act_last"],
+                                  "step": ns["step_first"] / ns["step_last"]},
+        **extra,
     }
 
 
@@ -178,13 +246,20 @@ def main(argv=None) -> int:
     where = f"core {core}" if core is not None else "all cores (this OS cannot pin a process)"
     print(f"carx-jax-bench --layout on {result['device']} ({where}): {args.lanes} lanes x {args.steps} steps, "
           f"best of {args.rounds}, ns per lane and step")
-    for what in ("observe", "act"):
+    for what in ("observe", "act", "step"):
         row = [f"episodes first {ns[what + '_first']:.1f}", f"last {ns[what + '_last']:.1f}"
                f" ({ns[what + '_first'] / ns[what + '_last']:.2f}x, same bits: {same[what + '_last']})"]
         if what == "observe":
             row.append(f"first, transposed around it {ns['observe_transposed']:.1f}"
                        f" (same bits: {same['observe_transposed']})")
         print(f"  {what:8s} " + "; ".join(row))
+    if "peer_fast" in result:
+        print(f"  the fast Numba peer, one thread, its whole coupled episode: "
+              f"{result['peer_fast']['ns_per_agent_step']:.1f} ns per agent step; issue 13's target (1.5x it) "
+              f"leaves {result['target_ns_per_agent_step']:.1f} ns for a whole agent step, and the step "
+              f"alone, episodes last, takes {result['step_last_over_target']:.2f}x that")
+    else:
+        print("  (numba is not installed: the peer on this core not timed; pip install -e .[bench])")
     print(f"wrote {out / 'layout.json'}", flush=True)
     return 0
 

@@ -216,7 +216,8 @@ def test_the_layout_bench_refuses_bad_sizes_before_anything_runs(monkeypatch, tm
 def test_the_layout_bench_runs_the_agent_with_the_episodes_last_to_the_bit():
     """bench_layout's programs: the belief update and the stationary choice called on arrays with the
     episodes on the trailing axes give the bits of the engine's vmapped layout (and so does the
-    episodes-first carry transposed around the update); the choices are not all alike."""
+    episodes-first carry transposed around the update, and the two in one step); the choices are not all
+    alike, and the step's predictions are the update's alone (its choices do not feed the update)."""
     import numpy as np
 
     from carx_jax import bench_layout
@@ -230,7 +231,22 @@ def test_the_layout_bench_runs_the_agent_with_the_episodes_last_to_the_bit():
         assert a.shape == b.shape == (6, 24) and np.array_equal(a, b)
     u = outs["act_first"][0]
     assert np.all(np.abs(u) <= 1.0) and len(np.unique(u)) > 10
-    r = bench_layout.measure(lanes=8, steps=3, rounds=1)
-    assert all(r["same_bits_as_episodes_first"].values())
+    for a, b in zip(outs["step_first"], outs["step_last"]):
+        assert a.shape == b.shape == (6, 24) and np.array_equal(a, b)
+    assert np.array_equal(outs["step_first"][0], outs["observe_first"][0])
+    assert not np.array_equal(outs["step_first"][1], u)  # chosen on the updated beliefs
+    r = bench_layout.measure(lanes=8, steps=3, rounds=1, peer=False)
+    assert all(r["same_bits_as_episodes_first"].values()) and len(r["same_bits_as_episodes_first"]) == 4
     assert all(v > 0 for v in r["ns_per_lane_step"].values()) and set(r["speedup_episodes_last"]) == {
-        "observe", "observe_transposed", "act"}
+        "observe", "observe_transposed", "act", "step"}
+    assert "peer_fast" not in r
+
+
+def test_the_layout_bench_times_the_fast_peer_on_its_core():
+    """The peer's row: its coupled episodes whole, one Numba thread, ns per agent step from the best call."""
+    pytest.importorskip("numba")
+    from carx_jax import bench_layout
+
+    row = bench_layout.peer_on_this_core(episodes=3, steps=4, rounds=2)
+    assert row["episodes"] == 3 and row["threads"] == 1
+    assert row["ns_per_agent_step"] == pytest.approx(row["best_s"] / (3 * 4 * 2) * 1e9)
