@@ -19,7 +19,8 @@ and checks that every layout gives the same bits. Where numba is installed (the 
 also times the fast Numba peer (:mod:`carx_jax._peer_fast`) on the same core, one thread, the
 paper's coupled condition whole (plant and records included) with ``lanes / 2`` episodes: issue 13's
 warm target (1.5x the peer) needs an engine whose whole agent step costs under two thirds of the
-peer's, and the ``step`` rows say how near the agent's arithmetic alone comes to that.
+peer's, and the ``step`` rows say how near the agent's arithmetic alone comes to that. The engine's
+own coupled condition is timed the same way (one device, the same episodes, everything counted).
 
 The coupled agent's regressor (D = 6, the control in slot 2), the paper's limits, grid and goal
 variance; random beliefs and regressors (a fixed seed).
@@ -182,6 +183,24 @@ def peer_on_this_core(episodes: int, steps: int, rounds: int) -> dict | None:
             "ns_per_agent_step": best / (episodes * steps * cfg.n_agents) * 1e9}
 
 
+def engine_on_this_core(episodes: int, steps: int, rounds: int) -> dict:
+    """The engine's coupled condition (:func:`carx_jax.montecarlo.run`, ``episodes`` episodes of ``steps``
+    steps, this process's one device), best of ``rounds`` warm calls: ns per agent step, everything counted
+    (noise, plant, records, statistics)."""
+    import dataclasses
+
+    from carx_jax import bench, montecarlo
+
+    cfg = dataclasses.replace(bench._cfg(episodes, steps), conditions=("coupled",))
+    montecarlo.run(cfg)  # compiles
+    best = float("inf")
+    for _ in range(rounds):
+        t = time.perf_counter()
+        montecarlo.run(cfg)
+        best = min(best, time.perf_counter() - t)
+    return {"episodes": episodes, "best_s": best, "ns_per_agent_step": best / (episodes * steps * cfg.n_agents) * 1e9}
+
+
 def measure(lanes: int = 1008, steps: int = 90, rounds: int = 7, seed: int = 0, peer: bool = True) -> dict:
     """Compile, check and time the seven programs, and the peer (``peer``) where numba is installed (see the
     module)."""
@@ -207,10 +226,10 @@ def measure(lanes: int = 1008, steps: int = 90, rounds: int = 7, seed: int = 0, 
             times[name].append(time.perf_counter() - t)
     ns = {name: min(v) / (steps * lanes) * 1e9 for name, v in times.items()}
     fast = peer_on_this_core(max(lanes // 2, 1), steps, rounds) if peer else None
-    extra = {}
+    extra = {"engine": engine_on_this_core(max(lanes // 2, 1), steps, rounds)} if peer else {}
     if fast is not None:
         # the target's bound: an engine at 1.5x the peer has 1/1.5 of its time per agent step, all in
-        extra = {"peer_fast": fast, "target_ns_per_agent_step": fast["ns_per_agent_step"] / 1.5,
+        extra |= {"peer_fast": fast, "target_ns_per_agent_step": fast["ns_per_agent_step"] / 1.5,
                  "step_last_over_target": ns["step_last"] / (fast["ns_per_agent_step"] / 1.5)}
     return {
         "device": str(jax.devices()[0]), "jax": jax.__version__, "lanes": lanes, "steps": steps, "rounds": rounds,
@@ -253,6 +272,9 @@ def main(argv=None) -> int:
             row.append(f"first, transposed around it {ns['observe_transposed']:.1f}"
                        f" (same bits: {same['observe_transposed']})")
         print(f"  {what:8s} " + "; ".join(row))
+    if "engine" in result:
+        print(f"  the engine, this core, its whole coupled condition ({result['engine']['episodes']} episodes): "
+              f"{result['engine']['ns_per_agent_step']:.1f} ns per agent step")
     if "peer_fast" in result:
         print(f"  the fast Numba peer, one thread, its whole coupled episode: "
               f"{result['peer_fast']['ns_per_agent_step']:.1f} ns per agent step; issue 13's target (1.5x it) "

@@ -250,3 +250,5 @@ def test_the_layout_bench_times_the_fast_peer_on_its_core():
     row = bench_layout.peer_on_this_core(episodes=3, steps=4, rounds=2)
     assert row["episodes"] == 3 and row["threads"] == 1
     assert row["ns_per_agent_step"] == pytest.approx(row["best_s"] / (3 * 4 * 2) * 1e9)
+    row = bench_layout.engine_on_this_core(episodes=3, steps=4, rounds=1)
+    assert row["episodes"] == 3 and row["ns_per_agent_step"] == pytest.approx(row["best_s"] / (3 * 4 * 2) * 1e9)
