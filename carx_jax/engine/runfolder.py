@@ -89,8 +89,8 @@ def engine_source() -> str:
 def engine_runtime() -> str:
     """The jax and jaxlib versions (XLA's code generation, hence round-off, changes between them).
 
-    Read from the modules, without starting JAX's backend: the CLI checks folders before it sets
-    the host's device count."""
+    Read from the modules, without starting JAX's backend (:func:`engine_platform` starts it, and is
+    asked only where a folder holds chunks)."""
     import jax
     import jaxlib
 
