@@ -404,6 +404,7 @@ def test_chunks_of_other_engine_code_refused_before_hydra_rewrites_the_folder(ru
     assert [p.name for p in (run / "chunks").iterdir()] == ["chunk_000000.npz"]
 
 
+@pytest.mark.slow
 def test_chunks_of_another_device_refused_before_hydra_rewrites_the_folder(runs):
     out, folder = runs["device"]
     assert out.returncode == 2, out.stderr

@@ -230,11 +230,13 @@ def test_chunks_of_another_device_are_refused(tmp_path, monkeypatch):
         assert str(data[runfolder.PLATFORM_KEY]) == runfolder.engine_platform() == f"{dev.platform} ({dev.device_kind})"
     runfolder.check(tmp_path, small)  # the same device: accepted
     monkeypatch.setattr(runfolder, "engine_platform", lambda: "gpu (NVIDIA H100 80GB HBM3)")
-    before = {p: p.read_bytes() for p in sorted(tmp_path.rglob("*")) if p.is_file()}
+    before = _folder_bytes(tmp_path)
+    compiled = []
+    monkeypatch.setattr(mc, "compile_plan", lambda *a, **k: compiled.append(a))
     with pytest.raises(mc.RunFolderError, match=rf"chunk_000000\.npz was computed on {dev.platform} .*, and this "
                        r"process runs on gpu \(NVIDIA H100 80GB HBM3\); refusing to mix"):
         mc.run(small, run_dir=tmp_path)
-    assert {p: p.read_bytes() for p in sorted(tmp_path.rglob("*")) if p.is_file()} == before
+    assert not compiled and _folder_bytes(tmp_path) == before
     monkeypatch.setattr(runfolder, "engine_platform", lambda: pytest.fail("the device was asked for"))
     runfolder.check(tmp_path / "new", small)
 
