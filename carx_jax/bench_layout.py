@@ -14,6 +14,9 @@ by side over ``steps`` scanned steps, best of ``rounds`` alternating warm calls:
 * ``step``: the two in one scanned step (the update, then the choice on the new belief), first and
   last: what an agent step of an engine with the episodes last would cost at best (its plant, noise,
   memories and records not counted);
+* ``step_inverse``: the same step with the fast peer's filter (the precision's inverse kept by
+  Sherman-Morrison updates, the choice's moments read off it), episodes first: what the peer's
+  cheaper algorithm costs in XLA's code (not the engine's filter: the same controls, other round-off);
 
 and checks that every layout gives the same bits. Where numba is installed (the ``bench`` extra) it
 also times the fast Numba peer (:mod:`carx_jax._peer_fast`) on the same core, one thread, the
@@ -58,10 +61,42 @@ def _inputs(lanes: int, steps: int, seed: int):
     }
 
 
+def _observe_inverse(mean, cov, alpha, beta, x, y):
+    """The Normal-Gamma update with the precision's inverse ``cov`` kept by a Sherman-Morrison rank-one
+    update (the fast peer's filter, not the engine's): (mean, cov, alpha, beta), the predictive scale."""
+    from carx_jax import linalg
+
+    k = linalg.matvec(cov, x)  # Lambda^-1 x
+    denom = 1.0 + linalg.dot(x, k)
+    err = y - linalg.dot(mean, x)
+    g = k / denom
+    return (mean + g * err, cov - g[:, None] * k[None, :], alpha + 0.5, beta + 0.5 * err * err / denom), \
+        beta / alpha * denom
+
+
+def _choose_inverse(mean, cov, alpha, beta, x0, params, limits, n_grid):
+    """:func:`carx_jax.agent.efe.act`'s stationary search with the moments read off the inverse
+    (q0 = x0' cov x0, w = (cov x0)_j, p = cov_jj) instead of a forward substitution: (u, J, pred_var)."""
+    from carx_jax import linalg
+    from carx_jax.agent import belief, efe
+
+    w = linalg.matvec(cov, x0)
+    mom = efe.Moments(m0=linalg.dot(mean, x0), s=mean[CONTROL], q0=linalg.dot(x0, w), w=w[CONTROL],
+                      p=cov[CONTROL, CONTROL])
+    bel = belief.NormalGamma(mean, None, alpha, beta)
+    symmetric = efe.exactly_symmetric(mom, limits, params, efe.TERMS)
+    coef = efe.stationary_cubic(mom, bel, params, form="paper", terms=efe.TERMS)
+    cand = efe.candidate_indices(coef, limits[0], limits[1], n_grid, rising_only=True)
+    best, index = efe.choose_candidate(mom, cand, limits, n_grid, bel, params, "paper", efe.TERMS, symmetric)
+    u = efe.grid_value(index, *limits, n_grid, dtype=mom.m0.dtype)
+    return u, best, beta / (alpha - 1.0) * (mom.q0 + 2.0 * mom.w * u + mom.p * u * u + 1.0)
+
+
 def programs(lanes: int, steps: int, seed: int = 0) -> dict:
     """name -> (compiled program, its arguments, the output compared across layouts)."""
     import jax
     import jax.numpy as jnp
+    import numpy as np
 
     from carx_jax.agent import belief, efe
 
@@ -126,7 +161,20 @@ def programs(lanes: int, steps: int, seed: int = 0) -> dict:
             return (shift + 1e-3 * out[0],) + tuple(post), (pred.scale2,) + out
         return jax.lax.scan(body, (jnp.zeros(lanes), mean, chol, alpha, beta), (xs, ys, x0s))[1]
 
+    def step_inverse(mean, cov, alpha, beta, xs, ys, x0s):
+        def one(mean, cov, alpha, beta, x, y, x0, p):
+            post, scale2 = _observe_inverse(mean, cov, alpha, beta, x, y)
+            return post, (scale2,) + _choose_inverse(*post, x0, p, limits, n_grid)
+
+        def body(c, xyx):
+            x, y, x0 = xyx
+            post, out = jax.vmap(one)(*c[1:], x, y, x0 + c[0][:, None] * others, params)
+            return (c[0] + 1e-3 * out[1],) + post, out
+        return jax.lax.scan(body, (jnp.zeros(lanes), mean, cov, alpha, beta), (xs, ys, x0s))[1]
+
     first = (inp["mean"], inp["chol"], inp["alpha"], inp["beta"])
+    chol = inp["chol"]
+    cov = np.linalg.inv(chol @ chol.transpose(0, 2, 1))  # the prior precision L L' inverted once, on the host
     last = (inp["mean"].T.copy(), inp["chol"].transpose(1, 2, 0).copy(), inp["alpha"], inp["beta"])
     xs_last, x0_last = inp["xs"].transpose(0, 2, 1).copy(), inp["x0"].transpose(0, 2, 1).copy()
     cases = {
@@ -137,6 +185,7 @@ def programs(lanes: int, steps: int, seed: int = 0) -> dict:
         "act_last": (act_last, last + (x0_last,)),
         "step_first": (step_first, first + (inp["xs"], inp["ys"], inp["x0"])),
         "step_last": (step_last, last + (xs_last, inp["ys"], x0_last)),
+        "step_inverse": (step_inverse, (inp["mean"], cov, inp["alpha"], inp["beta"], inp["xs"], inp["ys"], inp["x0"])),
     }
     return {name: (jax.jit(f).lower(*args).compile(), args) for name, (f, args) in cases.items()}
 
@@ -202,7 +251,7 @@ def engine_on_this_core(episodes: int, steps: int, rounds: int) -> dict:
 
 
 def measure(lanes: int = 1008, steps: int = 90, rounds: int = 7, seed: int = 0, peer: bool = True) -> dict:
-    """Compile, check and time the seven programs, and the peer (``peer``) where numba is installed (see the
+    """Compile, check and time the eight programs, and the peer (``peer``) where numba is installed (see the
     module)."""
     import jax
 
@@ -218,6 +267,11 @@ def measure(lanes: int = 1008, steps: int = 90, rounds: int = 7, seed: int = 0, 
         "act_last": all(np.array_equal(a, b) for a, b in zip(outs["act_first"], outs["act_last"])),
         "step_last": all(np.array_equal(a, b) for a, b in zip(outs["step_first"], outs["step_last"])),
     }
+    # the inverse's filter rounds otherwise: the same controls, and J within round-off
+    inverse = {"controls_differ": int(np.sum(outs["step_inverse"][1] != outs["step_first"][1])),
+               "controls": int(outs["step_first"][1].size),
+               "max_rel_diff_efe": float(np.max(np.abs(outs["step_inverse"][2] - outs["step_first"][2])
+                                                / np.abs(outs["step_first"][2])))}
     times: dict = {name: [] for name in progs}
     for _ in range(rounds):
         for name, (f, args) in progs.items():
@@ -233,11 +287,12 @@ def measure(lanes: int = 1008, steps: int = 90, rounds: int = 7, seed: int = 0, 
                  "step_last_over_target": ns["step_last"] / (fast["ns_per_agent_step"] / 1.5)}
     return {
         "device": str(jax.devices()[0]), "jax": jax.__version__, "lanes": lanes, "steps": steps, "rounds": rounds,
-        "dim": DIM, "ns_per_lane_step": ns, "same_bits_as_episodes_first": same,
+        "dim": DIM, "ns_per_lane_step": ns, "same_bits_as_episodes_first": same, "inverse_against_first": inverse,
         "speedup_episodes_last": {"observe": ns["observe_first"] / ns["observe_last"],
                                   "observe_transposed": ns["observe_first"] / ns["observe_transposed"],
                                   "act": ns["act_first"] / ns["act_last"],
-                                  "step": ns["step_first"] / ns["step_last"]},
+                                  "step": ns["step_first"] / ns["step_last"],
+                                  "step_inverse_over_first": ns["step_first"] / ns["step_inverse"]},
         **extra,
     }
 
@@ -272,6 +327,10 @@ def main(argv=None) -> int:
             row.append(f"first, transposed around it {ns['observe_transposed']:.1f}"
                        f" (same bits: {same['observe_transposed']})")
         print(f"  {what:8s} " + "; ".join(row))
+    inv = result["inverse_against_first"]
+    print(f"  step, the fast peer's filter (the precision's inverse by Sherman-Morrison, episodes first) "
+          f"{ns['step_inverse']:.1f} ({ns['step_first'] / ns['step_inverse']:.2f}x the engine's; controls differ: "
+          f"{inv['controls_differ']} of {inv['controls']}, J within {inv['max_rel_diff_efe']:.1e} relative)")
     if "engine" in result:
         print(f"  the engine, this core, its whole coupled condition ({result['engine']['episodes']} episodes): "
               f"{result['engine']['ns_per_agent_step']:.1f} ns per agent step")
