@@ -10,7 +10,9 @@ with ``steps`` iterations and with none (the difference is the iterations' own t
 of floating-point operations per
 problem-iteration (its cost analysis, the same difference), and a float64 matrix product on the
 same core as the reference for what the core can do. It runs in a process of its own pinned to
-one core (where the OS allows it), so that XLA's threads cannot spread over the host.
+one core (where the OS allows it), so that XLA's threads cannot spread over the host. The same
+iterations written for a trailing batch axis (:mod:`carx_jax.bench_newton_last`) are timed beside
+``vmap``'s.
 
 Writes ``newton.json`` into ``--out``. ``python -m carx_jax.bench_newton --help`` runs it alone.
 """
@@ -92,6 +94,7 @@ def measure(problems: int = 512, horizon: int = 5, dim: int = 7, seed: int = 0, 
     from carx_jax.agent.optimise import PlanSpec, minimise
     from carx_jax.agent.plan import CPU_COMPILE_OPTIONS
     from carx_jax.engine.program import compile_run
+    from carx_jax import bench_newton_last
     from carx_jax.agent.problem import causal_prefix
 
     pb, warm = random_problems(problems, horizon, dim, seed)
@@ -134,6 +137,8 @@ def measure(problems: int = 512, horizon: int = 5, dim: int = 7, seed: int = 0, 
         "gflops": achieved,
         "matmul_gflops": peak,
         "share_of_matmul": achieved / peak,
+        # the same iterations with the batch on the last axis (one start per problem, both layouts)
+        "batch_last": bench_newton_last.compare(problems * spec.restarts, horizon, dim, seed, min(rounds, 9)),
     }
 
 
@@ -166,7 +171,12 @@ def main(argv=None) -> int:
           f"  {result['ns_per_problem_iteration']:.0f} ns and {result['flops_per_problem_iteration']:.0f} "
           f"floating-point operations per problem-iteration: {result['gflops']:.2f} GFlop/s, "
           f"{100 * result['share_of_matmul']:.1f}% of a float64 matrix product's {result['matmul_gflops']:.1f} "
-          f"GFlop/s on the same core\nwrote {out / 'newton.json'}", flush=True)
+          f"GFlop/s on the same core", flush=True)
+    last = result["batch_last"]
+    print(f"  the same iterations, one start per problem ({last['problems']} problems): under vmap "
+          f"{last['vmap_ns_per_problem_iteration']:.0f} ns, with the batch last (every operation elementwise "
+          f"across it) {last['batch_last_ns_per_problem_iteration']:.0f} ns ({last['batch_last_speedup']:.2f}x; "
+          f"J within {last['max_rel_diff_j']:.1e} relative)\nwrote {out / 'newton.json'}", flush=True)
     return 0
 
 

@@ -175,6 +175,37 @@ def test_the_newton_bench_times_the_planners_own_minimisation(tmp_path):
     per = r["ns_per_problem_iteration"]
     assert r["gflops"] == pytest.approx(r["flops_per_problem_iteration"] / per)
     assert r["share_of_matmul"] == pytest.approx(r["gflops"] / r["matmul_gflops"])
+    last = r["batch_last"]
+    assert last["problems"] == 4 * 6 and last["batch_last_inside_limits"] and last["max_rel_diff_j"] < 1e-11
+    assert last["batch_last_speedup"] == pytest.approx(last["vmap_ns_per_problem_iteration"]
+                                                      / last["batch_last_ns_per_problem_iteration"])
+
+
+@pytest.mark.parametrize("horizon", [1, 3])
+def test_the_batch_last_newton_reaches_the_planners_j_and_never_rises(horizon):
+    """bench_newton_last.newton_last, the planner's Newton written for a trailing batch axis: on random
+    causal problems its plans stay in the box, never end above the start's J, and reach the J of
+    vmap(newton) within round-off (J is flat at the minimum: the plans themselves need not agree)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from carx_jax import bench_newton, bench_newton_last
+    from carx_jax.agent.optimise import newton
+    from carx_jax.agent.problem import causal_prefix, gram, value
+
+    pb, warm = bench_newton.random_problems(40, horizon, 5, seed=horizon)
+    prefix = causal_prefix(jax.tree.map(lambda x: x[0], pb))
+    gm = jax.vmap(gram)(pb)
+    want = jax.vmap(lambda p, g, v: newton(p, v, 10, 10, g, prefix))(pb, gm, warm)
+    got = bench_newton_last.newton_last(bench_newton_last.batch_last_inputs(pb, gm), jnp.moveaxis(warm, 0, -1),
+                                        10, prefix, 10).T
+    j = jax.vmap(value)
+    j_got, j_want, j_start = (np.asarray(j(pb, v)) for v in (got, want, warm))
+    assert np.all((np.asarray(got) >= np.asarray(pb.lo)) & (np.asarray(got) <= np.asarray(pb.hi)))
+    assert np.all(j_got <= j_start)
+    np.testing.assert_allclose(j_got, j_want, rtol=1e-11)
+    assert np.any(j_got < j_start - 1e-3)  # the iterations did move
 
 
 def test_the_newton_bench_refuses_a_time_too_small_to_measure(monkeypatch, tmp_path, capsys):
