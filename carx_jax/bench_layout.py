@@ -250,9 +250,9 @@ def engine_on_this_core(episodes: int, steps: int, rounds: int) -> dict:
     return {"episodes": episodes, "best_s": best, "ns_per_agent_step": best / (episodes * steps * cfg.n_agents) * 1e9}
 
 
-def measure(lanes: int = 1008, steps: int = 90, rounds: int = 7, seed: int = 0, peer: bool = True) -> dict:
-    """Compile, check and time the eight programs, and the peer (``peer``) where numba is installed (see the
-    module)."""
+def measure(lanes: int = 1008, steps: int = 90, rounds: int = 7, seed: int = 0, whole_steps: bool = True) -> dict:
+    """Compile, check and time the eight programs and, with ``whole_steps``, the engine's and (where numba is
+    installed) the fast peer's whole coupled steps on this core (see the module)."""
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -279,8 +279,8 @@ def measure(lanes: int = 1008, steps: int = 90, rounds: int = 7, seed: int = 0, 
             jax.block_until_ready(f(*args))
             times[name].append(time.perf_counter() - t)
     ns = {name: min(v) / (steps * lanes) * 1e9 for name, v in times.items()}
-    fast = peer_on_this_core(max(lanes // 2, 1), steps, rounds) if peer else None
-    extra = {"engine": engine_on_this_core(max(lanes // 2, 1), steps, rounds)} if peer else {}
+    fast = peer_on_this_core(max(lanes // 2, 1), steps, rounds) if whole_steps else None
+    extra = {"engine": engine_on_this_core(max(lanes // 2, 1), steps, rounds)} if whole_steps else {}
     if fast is not None:
         # the target's bound: an engine at 1.5x the peer has 1/1.5 of its time per agent step, all in
         extra |= {"peer_fast": fast, "target_ns_per_agent_step": fast["ns_per_agent_step"] / 1.5,

@@ -91,11 +91,11 @@ def measure(problems: int = 512, horizon: int = 5, dim: int = 7, seed: int = 0, 
     import jax.numpy as jnp
     import numpy as np
 
+    from carx_jax import bench_newton_last
     from carx_jax.agent.optimise import PlanSpec, minimise
     from carx_jax.agent.plan import CPU_COMPILE_OPTIONS
-    from carx_jax.engine.program import compile_run
-    from carx_jax import bench_newton_last
     from carx_jax.agent.problem import causal_prefix
+    from carx_jax.engine.program import compile_run
 
     pb, warm = random_problems(problems, horizon, dim, seed)
     spec = PlanSpec(horizon=horizon)

@@ -390,32 +390,21 @@ def test_mismatched_run_folder_refused_before_hydra_rewrites_it(runs):
 
 
 @pytest.mark.slow
-def test_chunks_of_other_engine_code_refused_before_hydra_rewrites_the_folder(runs):
-    out, folder = runs["stale"]
+@pytest.mark.parametrize("job, what", [
+    ("stale", "by engine code 000000000000, and the engine's code is now "),
+    ("device", "on gpu (NVIDIA H100 80GB HBM3), and this process runs on cpu "),
+])
+def test_chunks_of_other_engine_code_or_devices_refused_before_hydra_rewrites_the_folder(runs, job, what):
+    out, folder = runs[job]
     assert out.returncode == 2, out.stderr
     line = one_error_line(out)
     run = folder / "run"
-    assert line.startswith(f"carx-jax: error: {run / 'chunks' / 'chunk_000000.npz'} was computed by engine code "
-                           "000000000000, and the engine's code is now "), line
+    assert line.startswith(f"carx-jax: error: {run / 'chunks' / 'chunk_000000.npz'} was computed {what}"), line
     assert f"Delete {run / 'chunks'} to run the folder afresh" in line
     assert_clean(out)
     assert (run / ".hydra" / "overrides.yaml").read_text() == "- steps=5\n"
     assert sorted(p.name for p in run.iterdir()) == [".hydra", "chunks", "mc_config.json"]
     assert [p.name for p in (run / "chunks").iterdir()] == ["chunk_000000.npz"]
-
-
-@pytest.mark.slow
-def test_chunks_of_another_device_refused_before_hydra_rewrites_the_folder(runs):
-    out, folder = runs["device"]
-    assert out.returncode == 2, out.stderr
-    line = one_error_line(out)
-    run = folder / "run"
-    assert line.startswith(f"carx-jax: error: {run / 'chunks' / 'chunk_000000.npz'} was computed on gpu (NVIDIA "
-                           "H100 80GB HBM3), and this process runs on cpu "), line
-    assert f"Delete {run / 'chunks'} to run the folder afresh" in line
-    assert_clean(out)
-    assert (run / ".hydra" / "overrides.yaml").read_text() == "- steps=5\n"
-    assert sorted(p.name for p in run.iterdir()) == [".hydra", "chunks", "mc_config.json"]
 
 
 def test_bad_values_refused_by_dataclasses_too():

@@ -270,12 +270,12 @@ def test_the_layout_bench_runs_the_agent_with_the_episodes_last_to_the_bit():
     for a, b in zip(outs["step_first"], outs["step_inverse"]):
         assert a.shape == b.shape and np.allclose(a, b, rtol=1e-12, atol=0)
     assert np.array_equal(outs["step_first"][1], outs["step_inverse"][1])
-    r = bench_layout.measure(lanes=8, steps=3, rounds=1, peer=False)
+    r = bench_layout.measure(lanes=8, steps=3, rounds=1, whole_steps=False)
     assert all(r["same_bits_as_episodes_first"].values()) and len(r["same_bits_as_episodes_first"]) == 4
     assert all(v > 0 for v in r["ns_per_lane_step"].values()) and set(r["speedup_episodes_last"]) == {
         "observe", "observe_transposed", "act", "step", "step_inverse_over_first"}
     assert r["inverse_against_first"]["controls_differ"] == 0
-    assert "peer_fast" not in r
+    assert "peer_fast" not in r and "engine" not in r
 
 
 def test_the_layout_bench_times_the_fast_peer_on_its_core():
