@@ -83,13 +83,9 @@ def _choose_inverse(mean, cov, alpha, beta, x0, params, limits, n_grid):
     w = linalg.matvec(cov, x0)
     mom = efe.Moments(m0=linalg.dot(mean, x0), s=mean[CONTROL], q0=linalg.dot(x0, w), w=w[CONTROL],
                       p=cov[CONTROL, CONTROL])
-    bel = belief.NormalGamma(mean, None, alpha, beta)
-    symmetric = efe.exactly_symmetric(mom, limits, params, efe.TERMS)
-    coef = efe.stationary_cubic(mom, bel, params, form="paper", terms=efe.TERMS)
-    cand = efe.candidate_indices(coef, limits[0], limits[1], n_grid, rising_only=True)
-    best, index = efe.choose_candidate(mom, cand, limits, n_grid, bel, params, "paper", efe.TERMS, symmetric)
-    u = efe.grid_value(index, *limits, n_grid, dtype=mom.m0.dtype)
-    return u, best, beta / (alpha - 1.0) * (mom.q0 + 2.0 * mom.w * u + mom.p * u * u + 1.0)
+    u, info = efe.act_on_moments(mom, belief.NormalGamma(mean, None, alpha, beta), limits, params, n_grid=n_grid,
+                                 search="stationary")
+    return u, info.efe, info.pred_var
 
 
 def programs(lanes: int, steps: int, seed: int = 0) -> dict:
@@ -204,6 +200,17 @@ def _outputs(name: str, out) -> list:
     return [np.asarray(x) for x in out]
 
 
+def _best_warm(call, rounds: int) -> float:
+    """The best of ``rounds`` timed calls after an untimed first one (which compiles)."""
+    call()
+    best = float("inf")
+    for _ in range(rounds):
+        t = time.perf_counter()
+        call()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
 def peer_on_this_core(episodes: int, steps: int, rounds: int) -> dict | None:
     """The fast Numba peer's coupled condition (``episodes`` episodes of ``steps`` steps, one thread), best
     of ``rounds`` warm calls: ns per agent step, the whole episode counted. None without numba."""
@@ -220,12 +227,7 @@ def peer_on_this_core(episodes: int, steps: int, rounds: int) -> dict | None:
     threads = numba.get_num_threads()
     numba.set_num_threads(1)
     try:
-        peer.run_problem(prob, noise, "fast")  # compiles, or loads Numba's cache
-        best = float("inf")
-        for _ in range(rounds):
-            t = time.perf_counter()
-            peer.run_problem(prob, noise, "fast")
-            best = min(best, time.perf_counter() - t)
+        best = _best_warm(lambda: peer.run_problem(prob, noise, "fast"), rounds)  # the first compiles or loads
     finally:
         numba.set_num_threads(threads)
     return {"episodes": episodes, "threads": 1, "best_s": best,
@@ -241,12 +243,7 @@ def engine_on_this_core(episodes: int, steps: int, rounds: int) -> dict:
     from carx_jax import bench, montecarlo
 
     cfg = dataclasses.replace(bench._cfg(episodes, steps), conditions=("coupled",))
-    montecarlo.run(cfg)  # compiles
-    best = float("inf")
-    for _ in range(rounds):
-        t = time.perf_counter()
-        montecarlo.run(cfg)
-        best = min(best, time.perf_counter() - t)
+    best = _best_warm(lambda: montecarlo.run(cfg), rounds)  # the first call compiles
     return {"episodes": episodes, "best_s": best, "ns_per_agent_step": best / (episodes * steps * cfg.n_agents) * 1e9}
 
 

@@ -188,27 +188,22 @@ def runs(tmp_path_factory):
     (d / "run" / "mc_config.json").write_text(json.dumps(fingerprint(load_config(["steps=5"]))))
     (d / "run" / ".hydra" / "overrides.yaml").write_text("- steps=5\n")
     jobs["mismatch"] = (cli(d, f"hydra.run.dir={d / 'run'}", "steps=6"), d)
-    # The same config, but a chunk computed by other engine code (the package edited since)
-    d = root / "stale"
-    (d / "run" / ".hydra").mkdir(parents=True)
-    (d / "run" / "chunks").mkdir()
-    (d / "run" / "mc_config.json").write_text(json.dumps(fingerprint(load_config(["steps=5"]))))
-    (d / "run" / ".hydra" / "overrides.yaml").write_text("- steps=5\n")
-    np.savez(d / "run" / "chunks" / "chunk_000000.npz", episodes=np.asarray([0, 10]),
-             engine_source=np.asarray("0" * 64))
-    jobs["stale"] = (cli(d, f"hydra.run.dir={d / 'run'}", "steps=5"), d)
-    # The same config and engine, but a chunk computed on another device
+    # The same config, but one chunk computed by other engine code (the package edited since), or by this
+    # engine on another device
     from carx_jax.engine import runfolder
 
-    d = root / "device"
-    (d / "run" / ".hydra").mkdir(parents=True)
-    (d / "run" / "chunks").mkdir()
-    (d / "run" / "mc_config.json").write_text(json.dumps(fingerprint(load_config(["steps=5"]))))
-    (d / "run" / ".hydra" / "overrides.yaml").write_text("- steps=5\n")
-    np.savez(d / "run" / "chunks" / "chunk_000000.npz", episodes=np.asarray([0, 10]),
-             engine_source=np.asarray(runfolder.engine_source()), engine_runtime=np.asarray(runfolder.engine_runtime()),
-             engine_platform=np.asarray("gpu (NVIDIA H100 80GB HBM3)"))
-    jobs["device"] = (cli(d, f"hydra.run.dir={d / 'run'}", "steps=5"), d)
+    for name, record in [("stale", dict(engine_source="0" * 64)),
+                         ("device", dict(engine_source=runfolder.engine_source(),
+                                         engine_runtime=runfolder.engine_runtime(),
+                                         engine_platform="gpu (NVIDIA H100 80GB HBM3)"))]:
+        d = root / name
+        (d / "run" / ".hydra").mkdir(parents=True)
+        (d / "run" / "chunks").mkdir()
+        (d / "run" / "mc_config.json").write_text(json.dumps(fingerprint(load_config(["steps=5"]))))
+        (d / "run" / ".hydra" / "overrides.yaml").write_text("- steps=5\n")
+        np.savez(d / "run" / "chunks" / "chunk_000000.npz", episodes=np.asarray([0, 10]),
+                 **{k: np.asarray(v) for k, v in record.items()})
+        jobs[name] = (cli(d, f"hydra.run.dir={d / 'run'}", "steps=5"), d)
     slow_first = sorted(jobs, key=lambda name: name.startswith("row"))  # the compiling runs do not trail
     with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
         futures = {name: pool.submit(_run, jobs[name][0]) for name in slow_first}

@@ -280,10 +280,12 @@ def test_the_layout_bench_runs_the_agent_with_the_episodes_last_to_the_bit():
 
 def test_the_layout_bench_times_the_fast_peer_on_its_core():
     """The peer's row: its coupled episodes whole, one Numba thread, ns per agent step from the best call."""
-    pytest.importorskip("numba")
+    numba = pytest.importorskip("numba")
     from carx_jax import bench_layout
 
+    threads = numba.get_num_threads()
     row = bench_layout.peer_on_this_core(episodes=3, steps=4, rounds=2)
+    assert numba.get_num_threads() == threads  # the one-thread setting is undone
     assert row["episodes"] == 3 and row["threads"] == 1
     assert row["ns_per_agent_step"] == pytest.approx(row["best_s"] / (3 * 4 * 2) * 1e9)
     row = bench_layout.engine_on_this_core(episodes=3, steps=4, rounds=1)

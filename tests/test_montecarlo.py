@@ -186,6 +186,17 @@ def _folder_bytes(run_dir):
             if p.is_file() and p.name != ".carx-jax.lock"}
 
 
+def _refused_untouched(run_dir, cfg, monkeypatch, match):
+    """mc.run(cfg) on run_dir is refused with a message matching ``match``, nothing compiled and every
+    file (but the lock) byte-identical."""
+    before = _folder_bytes(run_dir)
+    compiled = []
+    monkeypatch.setattr(mc, "compile_plan", lambda *a, **k: compiled.append(a))
+    with pytest.raises(mc.RunFolderError, match=match):
+        mc.run(cfg, run_dir=run_dir)
+    assert not compiled and _folder_bytes(run_dir) == before
+
+
 def test_chunks_of_other_engine_code_are_refused_before_anything_is_written(tmp_path, monkeypatch):
     """A chunk records the digest of the package's code; after an edit of the code (same version),
     resuming refuses the folder, naming the chunk and what to do, and leaves every file as it was."""
@@ -193,14 +204,9 @@ def test_chunks_of_other_engine_code_are_refused_before_anything_is_written(tmp_
     mc.run(small, run_dir=tmp_path)
     with np.load(tmp_path / "chunks" / "chunk_000000.npz") as data:
         assert str(data[runfolder.SOURCE_KEY]) == runfolder.engine_source()
-    before = _folder_bytes(tmp_path)
     monkeypatch.setattr(runfolder, "engine_source", lambda: "f" * 64)
-    compiled = []
-    monkeypatch.setattr(mc, "compile_plan", lambda *a, **k: compiled.append(a))
-    with pytest.raises(mc.RunFolderError, match=r"chunk_000000\.npz was computed by engine code [0-9a-f]{12}, and "
-                       r"the engine's code is now ffffffffffff .*Delete .*chunks to run the folder afresh"):
-        mc.run(small, run_dir=tmp_path)
-    assert not compiled and _folder_bytes(tmp_path) == before
+    _refused_untouched(tmp_path, small, monkeypatch, r"chunk_000000\.npz was computed by engine code [0-9a-f]{12}, "
+                       r"and the engine's code is now ffffffffffff .*Delete .*chunks to run the folder afresh")
 
 
 def test_chunks_of_other_jax_versions_are_refused(tmp_path, monkeypatch):
@@ -230,13 +236,8 @@ def test_chunks_of_another_device_are_refused(tmp_path, monkeypatch):
         assert str(data[runfolder.PLATFORM_KEY]) == runfolder.engine_platform() == f"{dev.platform} ({dev.device_kind})"
     runfolder.check(tmp_path, small)  # the same device: accepted
     monkeypatch.setattr(runfolder, "engine_platform", lambda: "gpu (NVIDIA H100 80GB HBM3)")
-    before = _folder_bytes(tmp_path)
-    compiled = []
-    monkeypatch.setattr(mc, "compile_plan", lambda *a, **k: compiled.append(a))
-    with pytest.raises(mc.RunFolderError, match=rf"chunk_000000\.npz was computed on {dev.platform} .*, and this "
-                       r"process runs on gpu \(NVIDIA H100 80GB HBM3\); refusing to mix"):
-        mc.run(small, run_dir=tmp_path)
-    assert not compiled and _folder_bytes(tmp_path) == before
+    _refused_untouched(tmp_path, small, monkeypatch, rf"chunk_000000\.npz was computed on {dev.platform} .*, and "
+                       r"this process runs on gpu \(NVIDIA H100 80GB HBM3\); refusing to mix")
     monkeypatch.setattr(runfolder, "engine_platform", lambda: pytest.fail("the device was asked for"))
     runfolder.check(tmp_path / "new", small)
 

@@ -324,7 +324,23 @@ def act(
     ``"exact"`` drops the grid: the exact minimiser on [u_min, u_max] (:func:`exact_choice`;
     ``index`` is then -1).
     """
-    mom = moments(belief, x0, j)
+    return act_on_moments(moments(belief, x0, j), belief, limits, params, n_grid=n_grid, form=form, terms=terms,
+                          search=search)
+
+
+def act_on_moments(
+    mom: Moments,
+    belief: ng.NormalGamma,
+    limits: tuple[Array, Array],
+    params: EFEParams,
+    *,
+    n_grid: int,
+    form: str = "paper",
+    terms: tuple[str, ...] = TERMS,
+    search: str = "full",
+) -> tuple[Array, ActInfo]:
+    """:func:`act` from J's moments (:func:`moments`), however they were computed; of the belief only
+    alpha and beta are read."""
     u_min, u_max = limits
     n = n_grid
     n_upper = _upper_count(n)
